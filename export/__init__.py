@@ -1,0 +1,1 @@
+"""Export of a trained model into the encoder / mask / fusion ONNX graphs."""

@@ -1,0 +1,1 @@
+"""Training side: datasets (synthetic benchmark and real-format loaders) and, later, the network."""

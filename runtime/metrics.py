@@ -1,0 +1,90 @@
+"""Occupancy metrics (numpy): confusion matrix over frames, per-class IoU, mIoU and geometric IoU.
+
+Conventions (Occ3D, DESIGN.md §2): voxels outside the evaluation mask are ignored; mIoU averages the
+IoU of ids 0–5 (free excluded); a class absent from both prediction and ground truth has IoU NaN and
+is left out of the mean; geometric IoU scores occupied (any id but free) against free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .classes import CLASS_NAMES, FREE, NUM_CLASSES, SEMANTIC_IDS
+
+
+def confusion_matrix(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None,
+                     num_classes: int = NUM_CLASSES) -> np.ndarray:
+    """Counts int64 [C, C] with rows = ground truth and columns = prediction, inside `mask`."""
+    pred, gt = np.asarray(pred), np.asarray(gt)
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction shape {pred.shape} differs from ground truth shape {gt.shape}")
+    if mask is None:
+        mask = np.ones(gt.shape, dtype=bool)
+    mask = np.asarray(mask)
+    if mask.shape != gt.shape or mask.dtype != bool:
+        raise ValueError(f"mask must be bool with shape {gt.shape}, got {mask.dtype} {mask.shape}")
+    p, g = pred[mask].astype(np.int64), gt[mask].astype(np.int64)
+    for name, a in (("prediction", p), ("ground truth", g)):
+        if a.size and (a.min() < 0 or a.max() >= num_classes):
+            raise ValueError(f"{name} labels must be in 0..{num_classes - 1}, got {a.min()}..{a.max()}")
+    return np.bincount(g * num_classes + p, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+
+
+def iou_per_class(cm: np.ndarray) -> np.ndarray:
+    """IoU float64 [C] = TP / (TP + FP + FN); NaN where a class is in neither prediction nor truth."""
+    tp = np.diag(cm).astype(np.float64)
+    denom = cm.sum(axis=0) + cm.sum(axis=1) - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(denom > 0, tp / np.maximum(denom, 1), np.nan)
+
+
+def mean_iou(cm: np.ndarray, class_ids: tuple[int, ...] = SEMANTIC_IDS) -> float:
+    """Mean IoU over `class_ids` ignoring NaN classes; NaN if every one of them is NaN."""
+    ious = iou_per_class(cm)[list(class_ids)]
+    return float(np.nanmean(ious)) if np.any(~np.isnan(ious)) else float("nan")
+
+
+def geometric_iou(cm: np.ndarray, free_id: int = FREE) -> float:
+    """IoU of the occupied class (every id but `free_id`) against free; NaN if nothing is occupied."""
+    occ = np.ones(cm.shape[0], dtype=bool)
+    occ[free_id] = False
+    tp = cm[np.ix_(occ, occ)].sum()
+    fp = cm[free_id, occ].sum()  # truth free, predicted occupied
+    fn = cm[occ, free_id].sum()  # truth occupied, predicted free
+    denom = tp + fp + fn
+    return float(tp / denom) if denom > 0 else float("nan")
+
+
+@dataclass
+class OccupancyMetrics:
+    """Accumulates a confusion matrix over frames and reports IoU figures."""
+
+    num_classes: int = NUM_CLASSES
+    cm: np.ndarray = field(default=None)  # type: ignore[assignment]
+    frames: int = 0
+
+    def __post_init__(self) -> None:
+        if self.cm is None:
+            self.cm = np.zeros((self.num_classes, self.num_classes), dtype=np.int64)
+
+    def update(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """Add one frame (any shape, e.g. [X, Y, Z]) evaluated inside `mask`."""
+        self.cm += confusion_matrix(pred, gt, mask, self.num_classes)
+        self.frames += 1
+
+    def summary(self) -> dict:
+        """JSON-ready figures: per-class IoU by name (None for NaN), mIoU, geometric IoU, voxel count."""
+        ious = iou_per_class(self.cm)
+
+        def clean(x: float) -> float | None:
+            return None if np.isnan(x) else round(float(x), 6)
+
+        return {
+            "iou": {CLASS_NAMES[c]: clean(ious[c]) for c in SEMANTIC_IDS},
+            "miou": clean(mean_iou(self.cm)),
+            "geometric_iou": clean(geometric_iou(self.cm)),
+            "voxels": int(self.cm.sum()),
+            "frames": self.frames,
+        }

@@ -1,0 +1,1 @@
+"""Drone-side services and the `mcop-edge` command line."""

@@ -1,0 +1,165 @@
+"""The `mcop-edge` command line: one entry point, a subcommand per job.
+
+Subcommands that need the training side import it inside the handler, so the drone-side install
+(`pip install mcop-edge`) never imports torch or numba and says which extra to install instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+PROG = "mcop-edge"
+
+
+class CliError(Exception):
+    """A user error: printed as `mcop-edge <cmd>: error: <message>`, exit code 2."""
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
+    return value
+
+
+def _need_extra(module: str, extra: str):
+    """Import `module`, or explain which extra provides it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name and e.name.split(".")[0] in ("numba", "torch", "onnx", "onnxslim"):
+            raise CliError(f"this command needs {e.name}: pip install \"mcop-edge[{extra}]\"") from None
+        raise
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    gen = _need_extra("mcop_edge.models.data.synth.generate", "synth")
+    cfg = gen.SynthConfig(out=args.out, preset=args.preset, scenes=args.scenes, frames=args.frames, uavs=args.uavs,
+                          rig=args.rig, seed=args.seed, workers=args.workers, image_format=args.image_format,
+                          overwrite=args.overwrite)
+    if args.json:
+        _check_writable_file(args.json)
+    try:
+        result = gen.generate(cfg, progress=not args.quiet)
+    except gen.SynthError as e:
+        raise CliError(str(e)) from None
+    index = result["index"]
+    splits = " / ".join(f"{n} {s}" for s, n in index["splits"].items())
+    print(f"wrote {result['uav_frames']} UAV-frames ({len(index['scenes'])} scenes: {splits}) to {result['out']} "
+          f"in {result['seconds']:.1f} s ({result['uav_frames_per_s']:.2f} UAV-frames/s, "
+          f"{cfg.workers} worker{'s' if cfg.workers > 1 else ''})")
+    if args.preview:
+        path = _preview(Path(result["out"]), None, 0, Path(result["out"]) / "preview.png")
+        print(f"preview: {path}")
+    if args.json:
+        figures = {k: result[k] for k in ("out", "seconds", "uav_frames", "uav_frames_per_s", "config")}
+        Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
+    return 0
+
+
+def _preview(root: Path, scene: str | None, frame: int, out: Path) -> Path:
+    from mcop_edge.models.data.reader import DatasetError, SynthDataset
+    from mcop_edge.models.data.synth.preview import write_preview
+
+    try:
+        ds = SynthDataset(root)
+        scene = scene or ds.index["scenes"][0]["name"]
+        frames = {s["name"]: s["frames"] for s in ds.index["scenes"]}
+        if scene not in frames:
+            raise CliError(f"no scene {scene!r} in {root}; it has {', '.join(list(frames)[:5])}"
+                           + (" …" if len(frames) > 5 else ""))
+        if not 0 <= frame < frames[scene]:
+            raise CliError(f"--frame must be in 0..{frames[scene] - 1} for {scene}, got {frame}")
+        _check_writable_file(out)
+        return write_preview(ds.load(scene, frame), out)
+    except DatasetError as e:
+        raise CliError(str(e)) from None
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else Path(args.data) / "preview.png"
+    print(_preview(Path(args.data), args.scene, args.frame, out))
+    return 0
+
+
+def _check_writable_file(path: str | Path) -> None:
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"{p} is a folder; give a file name")
+    if not p.parent.is_dir() or not os.access(p.parent, os.W_OK):
+        raise CliError(f"cannot write {p}: {p.parent} is not a writable folder")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="Multi-UAV collaborative 3D occupancy prediction "
+                                     "(MCOP) on the edge.")
+    from mcop_edge import __version__
+
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="generate the synthetic multi-UAV occupancy benchmark",
+                       description="Generate procedural towns seen by a UAV swarm: ray-cast images, Occ3D-style "
+                                   "labels and visibility masks, calibrations and poses (docs/DATASET.md).")
+    p.add_argument("--out", required=True, help="output folder (created; must be new or empty)")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "paper"], help="size preset (default: tiny)")
+    p.add_argument("--scenes", type=positive_int, help="number of scenes (default: the preset's, 50 for tiny)")
+    p.add_argument("--frames", type=positive_int, help="frames per scene (default: the preset's, 10 for tiny)")
+    p.add_argument("--uavs", type=positive_int, help="UAVs per scene (default: 4 oblique, 5 five)")
+    p.add_argument("--rig", default="oblique", choices=["oblique", "five"],
+                   help="cameras per UAV: one oblique (Air-Co-Pred-like) or five (UAV3D-like)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default: 0)")
+    p.add_argument("--workers", type=positive_int, default=min(os.cpu_count() or 1, 8),
+                   help="worker processes (default: the number of cores, at most 8)")
+    p.add_argument("--image-format", choices=["jpg", "png"], help="image files (default: the preset's, jpg)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing benchmark folder")
+    p.add_argument("--preview", action="store_true", help="also write OUT/preview.png (a contact sheet)")
+    p.add_argument("--json", metavar="FILE", help="write the timing figures as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("view", help="render a contact sheet PNG of one benchmark frame",
+                       description="Write a PNG with each UAV's images beside top-down maps of its labels, "
+                                   "mask_camera and mask_swarm.")
+    p.add_argument("data", help="benchmark folder written by `mcop-edge synth`")
+    p.add_argument("--scene", help="scene name (default: the first)")
+    p.add_argument("--frame", type=non_negative_int, default=0, help="frame index (default: 0)")
+    p.add_argument("--out", help="PNG to write (default: DATA/preview.png)")
+    p.set_defaults(func=cmd_view)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as e:
+        print(f"{PROG} {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG} {args.command}: interrupted; nothing partial was left behind", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
