@@ -1,0 +1,33 @@
+# Two commands on a fresh machine with Python 3.10+: `make demo` (the main job) and `make test`.
+# Each creates .venv and installs the package with the pinned versions of constraints.txt.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-slow test-all lint clean
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[train,dev]"
+	touch $(STAMP)
+
+# The main job, until the collaborative demo lands: the default tiny benchmark plus a contact sheet.
+demo: $(STAMP)
+	$(BIN)/mcop-edge synth --out data/tiny --preset tiny --overwrite --preview --json data/tiny-synth.json
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ""
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

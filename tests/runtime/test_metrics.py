@@ -1,0 +1,94 @@
+"""Metrics against hand-computed cases."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mcop_edge.runtime.classes import FREE
+from mcop_edge.runtime.metrics import OccupancyMetrics, confusion_matrix, geometric_iou, iou_per_class, mean_iou
+
+
+def test_confusion_matrix_counts_rows_truth_columns_prediction():
+    gt = np.array([0, 0, 1, 1, 6, 6])
+    pred = np.array([0, 1, 1, 1, 6, 0])
+    cm = confusion_matrix(pred, gt)
+    assert cm[0, 0] == 1 and cm[0, 1] == 1 and cm[1, 1] == 2 and cm[6, 6] == 1 and cm[6, 0] == 1
+    assert cm.sum() == 6
+
+
+def test_iou_hand_computed():
+    # class 0: TP 1, FP 1 (gt 6 -> pred 0), FN 1 (gt 0 -> pred 1): IoU 1/3
+    # class 1: TP 2, FP 1, FN 0: IoU 2/3
+    gt = np.array([0, 0, 1, 1, 6, 6])
+    pred = np.array([0, 1, 1, 1, 6, 0])
+    ious = iou_per_class(confusion_matrix(pred, gt))
+    assert ious[0] == pytest.approx(1 / 3)
+    assert ious[1] == pytest.approx(2 / 3)
+    assert ious[6] == pytest.approx(1 / 2)
+    assert all(math.isnan(ious[c]) for c in (2, 3, 4, 5))  # absent from both: NaN
+    assert mean_iou(confusion_matrix(pred, gt)) == pytest.approx((1 / 3 + 2 / 3) / 2)  # NaN classes left out
+
+
+def test_geometric_iou_occupied_vs_free():
+    gt = np.array([0, 0, 1, 1, 6, 6])
+    pred = np.array([0, 1, 1, 1, 6, 0])
+    # occupied in gt: 4, occupied in pred: 5; both occupied: 4 (class confusion does not matter)
+    assert geometric_iou(confusion_matrix(pred, gt)) == pytest.approx(4 / 5)
+
+
+def test_mask_excludes_voxels():
+    gt = np.array([[2, 2], [3, 6]])
+    pred = np.array([[2, 3], [3, 3]])
+    mask = np.array([[True, False], [True, False]])
+    cm = confusion_matrix(pred, gt, mask)
+    assert cm.sum() == 2
+    assert mean_iou(cm) == pytest.approx(1.0)
+
+
+def test_class_missing_in_truth_but_predicted_scores_zero():
+    gt = np.array([1, 1, 6])
+    pred = np.array([1, 4, 6])
+    ious = iou_per_class(confusion_matrix(pred, gt))
+    assert ious[4] == 0.0
+    assert mean_iou(confusion_matrix(pred, gt)) == pytest.approx((0.5 + 0.0) / 2)
+
+
+def test_all_free_gives_nan_miou():
+    gt = np.full(5, FREE)
+    cm = confusion_matrix(gt, gt)
+    assert math.isnan(mean_iou(cm)) and math.isnan(geometric_iou(cm))
+
+
+def test_accumulation_over_frames_equals_one_big_frame():
+    rng = np.random.default_rng(0)
+    gts = [rng.integers(0, 7, (8, 8, 4)) for _ in range(3)]
+    preds = [rng.integers(0, 7, (8, 8, 4)) for _ in range(3)]
+    masks = [rng.random((8, 8, 4)) < 0.7 for _ in range(3)]
+    m = OccupancyMetrics()
+    for p, g, k in zip(preds, gts, masks):
+        m.update(p, g, k)
+    big = confusion_matrix(np.concatenate(preds), np.concatenate(gts), np.concatenate(masks))
+    assert np.array_equal(m.cm, big)
+    s = m.summary()
+    assert s["frames"] == 3 and s["voxels"] == int(sum(k.sum() for k in masks))
+    assert s["miou"] == pytest.approx(mean_iou(big), abs=1e-6)
+    assert set(s["iou"]) == {"others", "ground", "building", "vegetation", "vehicle", "road"}
+
+
+def test_summary_reports_none_for_nan():
+    m = OccupancyMetrics()
+    m.update(np.array([1, 6]), np.array([1, 6]))
+    s = m.summary()
+    assert s["iou"]["ground"] == 1.0 and s["iou"]["building"] is None
+
+
+@pytest.mark.parametrize("pred,gt,mask,msg", [
+    (np.zeros(3), np.zeros(4), None, "shape"),
+    (np.zeros(3), np.zeros(3), np.ones(3), "mask must be bool"),
+    (np.array([0, 7, 0]), np.zeros(3), None, "0..6"),
+    (np.zeros(3), np.array([-1, 0, 0]), None, "0..6"),
+])
+def test_bad_inputs_raise_clear_errors(pred, gt, mask, msg):
+    with pytest.raises(ValueError, match=msg):
+        confusion_matrix(pred, gt, mask)

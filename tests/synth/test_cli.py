@@ -1,0 +1,111 @@
+"""`mcop-edge synth` and `mcop-edge view` as a user runs them: real processes, real files."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+
+CLI = [sys.executable, "-m", "mcop_edge.service.cli"]
+
+
+def run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def listing(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--preset", "huge"], "invalid choice: 'huge'"),
+    (["--scenes", "-2"], "--scenes: must be a positive integer, got '-2'"),
+    (["--frames", "0"], "--frames: must be a positive integer, got '0'"),
+    (["--uavs", "x"], "--uavs: must be a positive integer, got 'x'"),
+    (["--workers", "-1"], "--workers: must be a positive integer"),
+    (["--seed", "-5"], "--seed: must be a non-negative integer"),
+    (["--uavs", "40"], "--uavs must be at most 16"),
+    (["--rig", "seven"], "invalid choice: 'seven'"),
+])
+def test_bad_arguments_give_a_clear_error_and_write_nothing(tmp_path, args, message):
+    before = listing(tmp_path)
+    r = run("synth", "--out", str(tmp_path / "out"), "--scenes", "1", "--frames", "1", *args)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and "Traceback" not in r.stderr
+    assert listing(tmp_path) == before
+
+
+def test_unwritable_output_is_refused_and_leaves_nothing(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    r = run("synth", "--out", str(blocker / "bench"), "--scenes", "1", "--frames", "1")
+    assert r.returncode == 2 and "not a writable folder" in r.stderr
+    r = run("synth", "--out", "/proc/mcop-edge-test/bench", "--scenes", "1", "--frames", "1")
+    assert r.returncode == 2 and "cannot write to /proc/mcop-edge-test/bench" in r.stderr
+    assert not Path("/proc/mcop-edge-test").exists()
+    assert listing(tmp_path) == ["a_file"]
+
+
+def test_existing_folders_are_never_overwritten_by_accident(tmp_path):
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "keep.txt").write_text("precious")
+    r = run("synth", "--out", str(other), "--scenes", "1", "--frames", "1", "--overwrite")
+    assert r.returncode == 2 and "does not hold a benchmark" in r.stderr
+    assert (other / "keep.txt").read_text() == "precious"
+
+
+def test_synth_then_overwrite_then_view(tmp_path):
+    out = tmp_path / "data" / "bench"  # parents are created
+    r = run("synth", "--out", str(out), "--scenes", "1", "--frames", "1", "--workers", "1", "--preview",
+            "--json", str(tmp_path / "t.json"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "wrote 4 UAV-frames" in r.stdout and (out / "preview.png").is_file()
+    sheet = cv2.imread(str(out / "preview.png"))
+    assert sheet is not None and sheet.shape[0] > 4 * 128 and sheet.shape[1] > 256 + 3 * 192
+    assert '"uav_frames_per_s"' in (tmp_path / "t.json").read_text()
+    r = run("synth", "--out", str(out), "--scenes", "1", "--frames", "1", "--quiet")
+    assert r.returncode == 2 and "--overwrite" in r.stderr
+    r = run("synth", "--out", str(out), "--scenes", "1", "--frames", "2", "--quiet", "--overwrite")
+    assert r.returncode == 0 and (out / "scenes/scene_0000/frame_001").is_dir()
+    r = run("view", str(out), "--frame", "1", "--out", str(tmp_path / "f1.png"))
+    assert r.returncode == 0 and cv2.imread(str(tmp_path / "f1.png")) is not None
+    r = run("view", str(out), "--frame", "5")
+    assert r.returncode == 2 and "--frame must be in 0..1" in r.stderr
+    r = run("view", str(out), "--scene", "scene_9999")
+    assert r.returncode == 2 and "no scene 'scene_9999'" in r.stderr
+    r = run("view", str(tmp_path))
+    assert r.returncode == 2 and "no index.json" in r.stderr
+    assert [p.name for p in tmp_path.iterdir() if "partial" in p.name] == []
+
+
+def test_interrupted_run_leaves_nothing_partial(tmp_path):
+    out = tmp_path / "bench"
+    proc = subprocess.Popen([*CLI, "synth", "--out", str(out), "--scenes", "20", "--workers", "1", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any("partial" in p.name for p in tmp_path.iterdir()):
+        time.sleep(0.1)
+    partial = [p for p in tmp_path.iterdir() if "partial" in p.name]
+    assert partial, "the generator never started writing"
+    while time.time() < deadline and not list(partial[0].rglob("*.jpg")):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err
+    assert listing(tmp_path) == []
+
+
+def test_drone_side_imports_neither_torch_nor_numba():
+    code = ("import sys; import mcop_edge.runtime.metrics, mcop_edge.runtime.geometry, mcop_edge.service.cli;"
+            "bad = [m for m in ('torch', 'onnx', 'numba', 'mcop_edge.models') if m in sys.modules];"
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": ""})
+    assert r.returncode == 0, r.stdout + r.stderr
