@@ -95,8 +95,29 @@ def _preview(root: Path, scene: str | None, frame: int, out: Path) -> Path:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    if args.stats:
+        return _stats(Path(args.data), args.json)
     out = Path(args.out) if args.out else Path(args.data) / "preview.png"
     print(_preview(Path(args.data), args.scene, args.frame, out))
+    return 0
+
+
+def _stats(root: Path, json_path: str | None) -> int:
+    from mcop_edge.models.data.reader import DatasetError, SynthDataset
+    from mcop_edge.models.data.stats import dataset_stats
+
+    if json_path:
+        _check_writable_file(json_path)
+    try:
+        stats = dataset_stats(SynthDataset(root))
+    except DatasetError as e:
+        raise CliError(str(e)) from None
+    for split, s in stats.items():
+        shares = ", ".join(f"{k} {v:.1%}" for k, v in s["class_share"].items())
+        print(f"{split}: {s['uav_frames']} UAV-frames; mask_camera {s['mask_camera_mean']:.1%} of the grid, "
+              f"mask_swarm {s['mask_swarm_mean']:.1%}; classes: {shares}")
+    if json_path:
+        Path(json_path).write_text(json.dumps(stats, indent=1) + "\n")
     return 0
 
 
@@ -143,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", help="scene name (default: the first)")
     p.add_argument("--frame", type=non_negative_int, default=0, help="frame index (default: 0)")
     p.add_argument("--out", help="PNG to write (default: DATA/preview.png)")
+    p.add_argument("--stats", action="store_true",
+                   help="instead of a sheet, print class shares and observed shares of the grid per split")
+    p.add_argument("--json", metavar="FILE", help="with --stats: also write them as JSON")
     p.set_defaults(func=cmd_view)
     return parser
 
