@@ -75,7 +75,10 @@ class SynthDataset:
         meta_path = udir / "meta.json"
         if not meta_path.is_file():
             raise DatasetError(f"missing {meta_path}")
-        meta = json.loads(meta_path.read_text())
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{meta_path} is not valid JSON: {e}") from None
         images = []
         for cam in meta["cameras"]:
             if not with_images:

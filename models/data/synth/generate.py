@@ -100,7 +100,7 @@ def save_npz(path: Path, **arrays: np.ndarray) -> None:
 
 
 def _write_json(path: Path, obj) -> None:
-    path.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
+    path.write_text(json.dumps(obj, indent=1) + "\n")
 
 
 def _matrix(a: np.ndarray) -> list:
@@ -151,14 +151,15 @@ def _try_scene(cfg, preset, scene: int, attempt: int, root: Path) -> dict | None
             images.append([img for img, _ in rendered])
             views.append([DepthView(calib.world_from_cam, calib.K, depth)
                           for (_, calib), (_, depth) in zip(per_uav, rendered)])
-        swarm_views = [v for per_uav in views for v in per_uav]
         for k in range(cfg.uavs):
             pose = poses[k][f]
             w_e = pose.world_from_ego()
             sem = semantics(vol, preset.grid, w_e)
             class_voxels += np.bincount(sem.ravel(), minlength=NUM_CLASSES)
-            labels = {"semantics": sem, "mask_camera": observed(preset.grid, w_e, views[k]),
-                      "mask_swarm": observed(preset.grid, w_e, swarm_views)}
+            mask_camera = observed(preset.grid, w_e, views[k])
+            peers = [v for j, per_uav in enumerate(views) if j != k for v in per_uav]
+            labels = {"semantics": sem, "mask_camera": mask_camera,
+                      "mask_swarm": observed(preset.grid, w_e, peers, already=mask_camera)}
             _write_uav_frame(sdir / f"frame_{f:03d}" / f"uav_{k}", cfg, preset, name, f, k, stamp, pose, w_e,
                              shots[k], images[k], labels)
     if np.any(class_voxels[:FREE] == 0):

@@ -40,11 +40,13 @@ def semantics(vol: Volume, grid: EgoGrid, world_from_ego: np.ndarray) -> np.ndar
     return out
 
 
-def observed(grid: EgoGrid, world_from_ego: np.ndarray, views: list[DepthView]) -> np.ndarray:
-    """bool [X, Y, Z]: voxels of the grid at `world_from_ego` that any of `views` observes."""
+def observed(grid: EgoGrid, world_from_ego: np.ndarray, views: list[DepthView],
+             already: np.ndarray | None = None) -> np.ndarray:
+    """bool [X, Y, Z]: voxels of the grid at `world_from_ego` that any of `views` observes, or that
+    `already` [X, Y, Z] marks as observed (those are not tested again)."""
     centres = np.ascontiguousarray(grid.centers().reshape(-1, 3))  # ego [V, 3]
     half = np.asarray(grid.voxel_size, np.float64) / 2.0
-    seen = np.zeros(centres.shape[0], bool)
+    seen = np.zeros(centres.shape[0], bool) if already is None else already.reshape(-1).copy()
     for view in views:
         cam_from_ego = G.invert_rigid(view.world_from_cam) @ world_from_ego
         observe_voxels(centres, half, cam_from_ego, view.K, np.linalg.inv(view.K), view.depth, seen)

@@ -169,7 +169,7 @@ class TownBuilder:
         self.columns: list[tuple] = []  # deferred 3D painting: (kind, args)
         self.vehicles: list[Vehicle] = []
         self.counts = {k: 0 for k in ("buildings", "trees", "hedges", "poles", "benches", "containers",
-                                      "planters", "moving_vehicles", "parked_vehicles", "grass_patches")}
+                                      "planters", "bins", "moving_vehicles", "parked_vehicles", "grass_patches")}
         self.top = 0.0  # highest structure, sets the volume height
 
     def _within(self, a: float, b: float, lo_margin: float, hi_margin: float) -> float:
@@ -393,7 +393,7 @@ class TownBuilder:
             for _ in range(int(rng.integers(1, 4))):
                 self.pole(self._within(x0, x1, 1, 1), self._within(y0, y1, 1, 1), rng.uniform(3.0, 5.0))
             bx, by = self._within(x0, x1, 1, 3), self._within(y0, y1, 1, 2)
-            self.furniture(bx, bx + 0.7, by, by + 0.7, 1.0, M.BIN, "benches")
+            self.furniture(bx, bx + 0.7, by, by + 0.7, 1.0, M.BIN, "bins")
         else:  # yard: stacked containers on dirt
             self.paint_ground(x0, x1, y0, y1, int(rng.choice([M.DIRT, M.PARKING])))
             for _ in range(int(rng.integers(2, 8))):
