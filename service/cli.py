@@ -71,7 +71,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         print(f"preview: {path}")
     if args.json:
         figures = {k: result[k] for k in ("out", "seconds", "uav_frames", "uav_frames_per_s", "config")}
-        Path(args.json).write_text(json.dumps(figures, indent=1) + "\n")
+        _write_text(args.json, json.dumps(figures, indent=1) + "\n")
     return 0
 
 
@@ -117,16 +117,29 @@ def _stats(root: Path, json_path: str | None) -> int:
         print(f"{split}: {s['uav_frames']} UAV-frames; mask_camera {s['mask_camera_mean']:.1%} of the grid, "
               f"mask_swarm {s['mask_swarm_mean']:.1%}; classes: {shares}")
     if json_path:
-        Path(json_path).write_text(json.dumps(stats, indent=1) + "\n")
+        _write_text(json_path, json.dumps(stats, indent=1) + "\n")
     return 0
 
 
 def _check_writable_file(path: str | Path) -> None:
+    """Refuse early a file that could not be written later (missing parents are created then)."""
     p = Path(path)
     if p.is_dir():
         raise CliError(f"{p} is a folder; give a file name")
-    if not p.parent.is_dir() or not os.access(p.parent, os.W_OK):
-        raise CliError(f"cannot write {p}: {p.parent} is not a writable folder")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise CliError(f"cannot write {p}: {parent} is not a writable folder")
+
+
+def _write_text(path: str | Path, text: str) -> None:
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+    except OSError as e:
+        raise CliError(f"could not write {p}: {e.strerror or e}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -32,8 +32,10 @@ def listing(root: Path) -> list[str]:
     (["--seed", "-5"], "--seed: must be a non-negative integer"),
     (["--uavs", "40"], "--uavs must be at most 16"),
     (["--rig", "seven"], "invalid choice: 'seven'"),
+    (["--json", "TMP"], "is a folder; give a file name"),
 ])
 def test_bad_arguments_give_a_clear_error_and_write_nothing(tmp_path, args, message):
+    args = [a.replace("TMP", str(tmp_path)) for a in args]
     before = listing(tmp_path)
     r = run("synth", "--out", str(tmp_path / "out"), "--scenes", "1", "--frames", "1", *args)
     assert r.returncode == 2, r.stderr
@@ -64,12 +66,12 @@ def test_existing_folders_are_never_overwritten_by_accident(tmp_path):
 def test_synth_then_overwrite_then_view(tmp_path):
     out = tmp_path / "data" / "bench"  # parents are created
     r = run("synth", "--out", str(out), "--scenes", "1", "--frames", "1", "--workers", "1", "--preview",
-            "--json", str(tmp_path / "t.json"), "--quiet")
+            "--json", str(tmp_path / "figures" / "t.json"), "--quiet")
     assert r.returncode == 0, r.stderr
     assert "wrote 4 UAV-frames" in r.stdout and (out / "preview.png").is_file()
     sheet = cv2.imread(str(out / "preview.png"))
     assert sheet is not None and sheet.shape[0] > 4 * 128 and sheet.shape[1] > 256 + 3 * 192
-    assert '"uav_frames_per_s"' in (tmp_path / "t.json").read_text()
+    assert '"uav_frames_per_s"' in (tmp_path / "figures" / "t.json").read_text()  # parents made
     r = run("synth", "--out", str(out), "--scenes", "1", "--frames", "1", "--quiet")
     assert r.returncode == 2 and "--overwrite" in r.stderr
     r = run("synth", "--out", str(out), "--scenes", "1", "--frames", "2", "--quiet", "--overwrite")
