@@ -87,9 +87,10 @@ def test_synth_then_overwrite_then_view(tmp_path):
     assert [p.name for p in tmp_path.iterdir() if "partial" in p.name] == []
 
 
-def test_interrupted_run_leaves_nothing_partial(tmp_path):
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
     out = tmp_path / "bench"
-    proc = subprocess.Popen([*CLI, "synth", "--out", str(out), "--scenes", "20", "--workers", "1", "--quiet"],
+    proc = subprocess.Popen([*CLI, "synth", "--out", str(out), "--scenes", "20", "--workers", workers, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and not any("partial" in p.name for p in tmp_path.iterdir()):
