@@ -1,0 +1,165 @@
+"""SAFE, the Spatial-Aware Feature Encoder: learned voxel queries that attend to the cameras'
+multi-scale features (Voxel-Image Attention) and to each other (Cross-Voxel Attention).
+
+Voxel queries live on a coarse ego grid [X', Y', Z'] and are flattened z-major (index
+z·Y'·X' + y·X' + x), so each z-slice is one contiguous (Y', X') map: Cross-Voxel Attention treats
+the slices as the levels of multi-scale deformable attention, which decomposes 3-D sampling into
+4-D `grid_sample` calls (exportable everywhere).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mcop_edge.runtime.grid import EgoGrid
+
+from .deform_attn import MSDeformAttn, ms_deform_attn
+
+
+@dataclass(frozen=True)
+class SAFEConfig:
+    query_grid: EgoGrid  # coarse grid of the voxel queries
+    embed_dims: int = 64  # channels of every query and feature map
+    num_heads: int = 4
+    num_levels: int = 3  # FPN levels the queries read
+    anchors: int = 4  # reference heights per query inside its voxel (Voxel-Image Attention)
+    image_points: int = 2  # sampling points per anchor, head and level (P_s / anchors)
+    voxel_points: int = 4  # sampling points per head and z-slice (P_r)
+    layers: int = 2  # encoder layers (each: image attention, voxel attention, FFN)
+    ffn_dims: int = 128
+
+
+def anchor_points(grid: EgoGrid, anchors: int) -> torch.Tensor:
+    """Ego coordinates [Q, A, 3] of `anchors` heights inside each voxel of `grid`, z-major order."""
+    X, Y, Z = grid.shape
+    dx, dy, dz = grid.voxel_size
+    lo = grid.lower
+    x = lo[0] + (torch.arange(X, dtype=torch.float64) + 0.5) * dx
+    y = lo[1] + (torch.arange(Y, dtype=torch.float64) + 0.5) * dy
+    z0 = lo[2] + torch.arange(Z, dtype=torch.float64) * dz
+    frac = (torch.arange(anchors, dtype=torch.float64) + 0.5) / anchors
+    zz, yy, xx = torch.meshgrid(z0, y, x, indexing="ij")  # [Z, Y, X]
+    pts = torch.stack([xx[..., None].expand(-1, -1, -1, anchors), yy[..., None].expand(-1, -1, -1, anchors),
+                       zz[..., None] + frac * dz], dim=-1)  # [Z, Y, X, A, 3]
+    return pts.reshape(-1, anchors, 3).float()
+
+
+def project_anchors(anchors_ego: torch.Tensor, ego_to_pixel: torch.Tensor, image_size: tuple[int, int],
+                    eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised image coordinates [B, N, Q, A, 2] in [0, 1] (0 and 1 = outer pixel edges) of ego
+    anchors [Q, A, 3] in N cameras (ego_to_pixel [B, N, 4, 4]), and a bool [B, N, Q, A] of those in
+    front of the camera and inside the image."""
+    W, H = image_size
+    Q, A, _ = anchors_ego.shape
+    homog = torch.cat([anchors_ego, torch.ones_like(anchors_ego[..., :1])], -1).reshape(1, 1, Q * A, 4)
+    cam = homog @ ego_to_pixel.transpose(-1, -2)  # [B, N, Q·A, 4]: (u·d, v·d, d, 1)
+    depth = cam[..., 2:3]
+    uv = cam[..., :2] / depth.clamp(min=eps)  # pixel coordinates, centres at integers
+    scale = torch.tensor([W, H], dtype=uv.dtype, device=uv.device)
+    norm = (uv + 0.5) / scale
+    valid = (depth[..., 0] > eps) & (norm >= 0).all(-1) & (norm <= 1).all(-1)
+    B, N = ego_to_pixel.shape[:2]
+    return norm.view(B, N, Q, A, 2), valid.view(B, N, Q, A)
+
+
+class VoxelImageAttention(nn.Module):
+    """Each voxel query samples every camera's multi-scale features around the projections of its
+    anchors; anchors a camera does not see get zero weight, and the result is averaged over the
+    cameras that see at least one anchor (cameras that see none contribute nothing)."""
+
+    def __init__(self, cfg: SAFEConfig) -> None:
+        super().__init__()
+        C, H, L, A, P = cfg.embed_dims, cfg.num_heads, cfg.num_levels, cfg.anchors, cfg.image_points
+        if C % H:
+            raise ValueError(f"embed_dims must be divisible by num_heads, got embed_dims={C} and num_heads={H}")
+        self.cfg = cfg
+        self.sampling_offsets = nn.Linear(C, H * L * A * P * 2)
+        self.attention_weights = nn.Linear(C, H * L * A * P)
+        self.value_proj = nn.Linear(C, C)
+        self.output_proj = nn.Linear(C, C)
+        nn.init.zeros_(self.sampling_offsets.weight)
+        nn.init.uniform_(self.sampling_offsets.bias, -0.5, 0.5)  # pixels of each level
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+
+    def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
+                feats: list[torch.Tensor]) -> torch.Tensor:
+        """query [B, Q, C]; anchors_uv [B, N, Q, A, 2]; anchors_valid [B, N, Q, A]; feats: per level
+        [B·N, C, h, w]. Returns [B, Q, C]."""
+        cfg = self.cfg
+        B, Q, C = query.shape
+        N = anchors_uv.shape[1]
+        H, L, A, P = cfg.num_heads, cfg.num_levels, cfg.anchors, cfg.image_points
+        shapes = [(f.shape[-2], f.shape[-1]) for f in feats]
+        value = torch.cat([f.flatten(2) for f in feats], -1).transpose(1, 2)  # [B·N, ΣHW, C]
+        value = self.value_proj(value).view(B * N, -1, H, C // H)  # [B·N, ΣHW, heads, c]
+        sizes = torch.tensor([[w, h] for h, w in shapes], dtype=query.dtype, device=query.device)  # [L, 2]
+        offsets = self.sampling_offsets(query).view(B, 1, Q, H, L, A, P, 2) / sizes[:, None, None, :]
+        ref = anchors_uv.view(B, N, Q, 1, 1, A, 1, 2)
+        loc = (ref + offsets).view(B * N, Q, H, L, A * P, 2)  # [B·N, Q, heads, L, A·P, 2]
+        weights = self.attention_weights(query).view(B, 1, Q, H, L * A * P).softmax(-1)
+        seen = anchors_valid.view(B, N, Q, 1, 1, A, 1).to(query.dtype)
+        weights = (weights.view(B, 1, Q, H, L, A, P) * seen).view(B * N, Q, H, L, A * P)
+        out = ms_deform_attn(value, shapes, loc, weights).view(B, N, Q, C)  # [B, N, Q, C]
+        cams = anchors_valid.any(-1).to(query.dtype)  # [B, N, Q]: camera sees the query
+        out = (out * cams[..., None]).sum(1) / cams.sum(1).clamp(min=1.0)[..., None]  # [B, Q, C]
+        return self.output_proj(out)
+
+
+class CrossVoxelAttention(nn.Module):
+    """Deformable attention among voxel queries: z-slices are the levels, (x, y) the sampled plane."""
+
+    def __init__(self, cfg: SAFEConfig) -> None:
+        super().__init__()
+        X, Y, Z = cfg.query_grid.shape
+        self.shape = (X, Y, Z)
+        self.attn = MSDeformAttn(cfg.embed_dims, cfg.num_heads, num_levels=Z, num_points=cfg.voxel_points)
+        ys, xs = torch.meshgrid((torch.arange(Y) + 0.5) / Y, (torch.arange(X) + 0.5) / X, indexing="ij")
+        ref = torch.stack([xs, ys], -1).view(1, Y * X, 1, 2).repeat(1, Z, 1, 1)  # [1, Q, 1, 2], z-major
+        self.register_buffer("reference", ref, persistent=False)
+
+    def forward(self, query: torch.Tensor) -> torch.Tensor:
+        X, Y, Z = self.shape
+        ref = self.reference.expand(query.shape[0], -1, -1, -1)
+        return self.attn(query, ref, query, [(Y, X)] * Z)
+
+
+class SAFELayer(nn.Module):
+    def __init__(self, cfg: SAFEConfig) -> None:
+        super().__init__()
+        C = cfg.embed_dims
+        self.image_attn = VoxelImageAttention(cfg)
+        self.voxel_attn = CrossVoxelAttention(cfg)
+        self.ffn = nn.Sequential(nn.Linear(C, cfg.ffn_dims), nn.ReLU(inplace=True), nn.Linear(cfg.ffn_dims, C))
+        self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
+
+    def forward(self, query, anchors_uv, anchors_valid, feats):
+        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats))
+        query = self.norms[1](query + self.voxel_attn(query))
+        return self.norms[2](query + self.ffn(query))
+
+
+class SAFE(nn.Module):
+    """Voxel queries → F_occ [B, C, Z', Y', X'] from multi-scale camera features."""
+
+    def __init__(self, cfg: SAFEConfig) -> None:
+        super().__init__()
+        X, Y, Z = cfg.query_grid.shape
+        self.cfg = cfg
+        self.queries = nn.Parameter(torch.randn(X * Y * Z, cfg.embed_dims) * 0.02)  # [Q, C], z-major
+        self.register_buffer("anchors", anchor_points(cfg.query_grid, cfg.anchors), persistent=False)
+        self.layers = nn.ModuleList(SAFELayer(cfg) for _ in range(cfg.layers))
+
+    def forward(self, feats: list[torch.Tensor], ego_to_pixel: torch.Tensor,
+                image_size: tuple[int, int]) -> torch.Tensor:
+        """feats: per level [B·N, C, h, w]; ego_to_pixel [B, N, 4, 4] for images of `image_size` (W, H)."""
+        X, Y, Z = self.cfg.query_grid.shape
+        B = ego_to_pixel.shape[0]
+        uv, valid = project_anchors(self.anchors, ego_to_pixel, image_size)
+        query = self.queries[None].expand(B, -1, -1)
+        for layer in self.layers:
+            query = layer(query, uv, valid, feats)
+        return query.transpose(1, 2).reshape(B, -1, Z, Y, X)  # F_occ [B, C, Z', Y', X']

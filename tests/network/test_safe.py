@@ -1,0 +1,72 @@
+"""SAFE: anchor projection, the camera gate of Voxel-Image Attention, shapes and gradients."""
+
+import numpy as np
+import torch
+
+from mcop_edge.models.network.safe import SAFE, SAFEConfig, VoxelImageAttention, anchor_points, project_anchors
+from mcop_edge.runtime import geometry as G
+from mcop_edge.runtime.grid import EgoGrid
+
+GRID = EgoGrid((8, 8, 2), (12.5, 12.5, 12.8))
+
+
+def oblique_ego_to_pixel(W=64, H=32, pitch=0.8, altitude=50.0) -> torch.Tensor:
+    K = G.intrinsics(W, H, np.deg2rad(80))
+    world_from_cam = G.rigid(G.camera_mount(0.0, pitch), np.array([0.0, 0.0, altitude]))
+    cam_from_ego = G.invert_rigid(world_from_cam) @ G.world_from_ego(np.zeros(3), 0.0)
+    return torch.tensor(G.ego_to_pixel(K, cam_from_ego), dtype=torch.float32)
+
+
+def test_anchor_points_sit_inside_their_voxels_in_z_major_order():
+    pts = anchor_points(GRID, 4)
+    assert pts.shape == (8 * 8 * 2, 4, 3)
+    q = 1 * 64 + 2 * 8 + 3  # z=1, y=2, x=3
+    assert torch.allclose(pts[q, :, 0], torch.tensor(-50 + 3.5 * 12.5))
+    assert torch.allclose(pts[q, :, 1], torch.tensor(-50 + 2.5 * 12.5))
+    assert (pts[q, :, 2] > 12.8).all() and (pts[q, :, 2] < 25.6).all()
+
+
+def test_projection_matches_runtime_geometry_and_flags_points_out_of_view():
+    E = oblique_ego_to_pixel()
+    pts = anchor_points(GRID, 2)
+    uv, valid = project_anchors(pts, E[None, None], (64, 32))
+    ref_uv, depth = G.project(E.double().numpy(), pts.double().numpy())
+    inside = (depth > 1e-3) & (ref_uv[..., 0] >= -0.5) & (ref_uv[..., 0] <= 63.5) & \
+        (ref_uv[..., 1] >= -0.5) & (ref_uv[..., 1] <= 31.5)
+    assert np.array_equal(valid[0, 0].numpy(), inside)
+    assert 0 < inside.mean() < 1  # a forward camera sees part of the grid
+    got = uv[0, 0].numpy() * [64, 32] - 0.5
+    assert np.allclose(got[inside], ref_uv[inside], atol=1e-3)
+
+
+def test_a_camera_that_sees_nothing_contributes_nothing():
+    cfg = SAFEConfig(query_grid=GRID, embed_dims=16, num_heads=2, num_levels=2)
+    via = VoxelImageAttention(cfg)
+    torch.nn.init.normal_(via.attention_weights.weight)  # not the zero init: weights depend on the query
+    feats = [torch.randn(2, 16, 4, 8), torch.randn(2, 16, 2, 4)]  # B=1, N=2 cameras
+    query = torch.randn(1, 128, 16)
+    uv = torch.rand(1, 2, 128, 4, 2)
+    valid = torch.zeros(1, 2, 128, 4, dtype=torch.bool)
+    valid[:, 0] = True  # camera 0 sees every anchor, camera 1 none
+    both = via(query, uv, valid, feats)
+    feats_noise = [f.clone() for f in feats]
+    for f in feats_noise:
+        f[1] = torch.randn_like(f[1]) * 100  # change what camera 1 sees
+    assert torch.allclose(both, via(query, uv, valid, feats_noise), atol=1e-5)
+    only0 = via(query, uv[:, :1], valid[:, :1], [f[:1] for f in feats])
+    assert torch.allclose(both, only0, atol=1e-5)  # the average is over cameras that see the query
+    none = via(query, uv, torch.zeros_like(valid), feats)
+    assert torch.allclose(none, via.output_proj.bias.expand_as(none), atol=1e-6)
+
+
+def test_safe_shapes_and_gradients_reach_queries_and_features():
+    torch.manual_seed(0)
+    cfg = SAFEConfig(query_grid=GRID, embed_dims=16, num_heads=2, num_levels=2, layers=2, ffn_dims=32)
+    safe = SAFE(cfg)
+    feats = [torch.randn(2, 16, 4, 8, requires_grad=True), torch.randn(2, 16, 2, 4, requires_grad=True)]
+    E = oblique_ego_to_pixel()[None, None].repeat(2, 1, 1, 1)  # B=2, N=1
+    occ = safe(feats, E, (64, 32))
+    assert occ.shape == (2, 16, 2, 8, 8)  # [B, C, Z', Y', X']
+    occ.square().mean().backward()
+    assert safe.queries.grad.abs().sum() > 0
+    assert all(f.grad.abs().sum() > 0 for f in feats)
