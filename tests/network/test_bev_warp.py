@@ -1,0 +1,62 @@
+"""The warp τ: known motions by hand, and the torch version equal to the numpy runtime version."""
+
+import numpy as np
+import pytest
+import torch
+
+from mcop_edge.models.network import bev_warp as TW
+from mcop_edge.runtime import bev_warp as RW
+from mcop_edge.runtime import geometry as G
+
+GEOM = RW.BevGeometry(shape=(16, 16), cell=(2.0, 2.0))
+
+
+def affine(dst_pos, dst_yaw, src_pos, src_yaw):
+    return RW.src_from_dst(G.world_from_ego(np.array(dst_pos), dst_yaw), G.world_from_ego(np.array(src_pos), src_yaw))
+
+
+def test_same_pose_is_the_identity():
+    src = np.random.default_rng(0).random((3, 16, 16))
+    A = affine([5, 5, 50], 0.3, [5, 5, 60], 0.3)  # altitude does not matter
+    assert np.allclose(RW.warp_features(src, GEOM, A), src)
+    assert np.array_equal(RW.warp_mask(src[0] > 0.5, GEOM, A), src[0] > 0.5)
+
+
+def test_a_peer_one_cell_ahead_shifts_its_map_by_one_column():
+    src = np.random.default_rng(1).random((2, 16, 16))
+    A = affine([0, 0, 0], 0.0, [2.0, 0, 0], 0.0)  # the sender is 2 m (one cell) further along x
+    out = RW.warp_features(src, GEOM, A)
+    assert np.allclose(out[:, :, 1:], src[:, :, :-1])  # receiver column ix = sender column ix-1
+    assert np.allclose(out[:, :, 0], 0.0)  # outside the sender's grid
+
+
+def test_a_peer_turned_left_by_90_degrees():
+    src = np.zeros((1, 16, 16))
+    src[0, 8, 12] = 1.0  # sender: a cell ahead of it (x > 0), on its axis (y ≈ 0)
+    A = affine([0, 0, 0], 0.0, [0, 0, 0], np.pi / 2)  # the sender faces the receiver's +y (left)
+    out = RW.warp_features(src, GEOM, A)
+    iy, ix = np.unravel_index(np.argmax(out[0]), out[0].shape)
+    x, y = GEOM.centres()[iy, ix]
+    assert y > 0 and abs(x) < 2.0  # ahead of the sender = left of the receiver
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_torch_warp_equals_the_runtime_warp(seed):
+    rng = np.random.default_rng(seed)
+    src = rng.standard_normal((4, 16, 16))
+    mask = rng.random((16, 16)) > 0.5
+    A = affine([*rng.uniform(-10, 10, 2), 50], rng.uniform(-3, 3), [*rng.uniform(-10, 10, 2), 55], rng.uniform(-3, 3))
+    At = torch.tensor(A)[None]
+    ref = RW.warp_features(src, GEOM, A)
+    got = TW.warp_features(torch.tensor(src)[None], GEOM, At)[0].numpy()
+    assert np.allclose(got, ref, atol=1e-9)
+    ref_m = RW.warp_mask(mask, GEOM, A)
+    got_m = TW.warp_mask(torch.tensor(mask)[None], GEOM, At)[0].numpy() > 0.5
+    assert (got_m != ref_m).mean() < 0.01  # ties at exact half-cells may round differently
+
+
+def test_torch_warp_is_differentiable():
+    src = torch.randn(1, 2, 16, 16, requires_grad=True)
+    A = torch.tensor(affine([0, 0, 0], 0.1, [3, -2, 0], -0.4))[None]
+    TW.warp_features(src, GEOM, A).sum().backward()
+    assert src.grad.abs().sum() > 0
