@@ -1,0 +1,93 @@
+"""CAFI, Cross-Agent Feature Integration: aggregate what the peers sent, lift it into a volume, fuse
+it with the ego's F_occ, and decode to the output grid.
+
+Aggregation rule: the masked mean over peers — each cell averages the features of the peers that
+sent it (a cell nobody sent is zero) — with the "received" cell mask as an extra channel, so the
+network knows where nothing arrived. With zero peers the received map is all zeros and the mask is
+empty: the same graph predicts from the ego's own features.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def aggregate(features: list[torch.Tensor], masks: list[torch.Tensor], like: torch.Tensor) -> tuple[torch.Tensor,
+                                                                                                     torch.Tensor]:
+    """Masked mean of per-peer features [B, C, Y, X] with cell masks [B, Y, X]; `like` [B, C, Y, X]
+    gives shape and dtype when there are no peers. Returns (features [B, C, Y, X], mask [B, Y, X])."""
+    if not features:
+        return torch.zeros_like(like), torch.zeros_like(like[:, 0], dtype=torch.bool)
+    count = torch.stack([m.to(like.dtype) for m in masks]).sum(0)  # [B, Y, X]
+    total = torch.stack(features).sum(0)  # [B, C, Y, X] (unselected cells are already zero)
+    return total / count.clamp(min=1.0)[:, None], count > 0
+
+
+class ConvBlock3d(nn.Sequential):
+    def __init__(self, in_ch: int, out_ch: int) -> None:
+        super().__init__(nn.Conv3d(in_ch, out_ch, 3, padding=1, bias=False), nn.BatchNorm3d(out_ch),
+                         nn.ReLU(inplace=True))
+
+
+class ResBlock3d(nn.Module):
+    def __init__(self, ch: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(ConvBlock3d(ch, ch), nn.Conv3d(ch, ch, 3, padding=1, bias=False), nn.BatchNorm3d(ch))
+        self.relu = nn.ReLU(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.relu(x + self.body(x))
+
+
+class CAFI(nn.Module):
+    """(F_occ [B, C, Z', Y', X'], received [B, C_bev, Y', X'], mask [B, Y', X']) → voxel features
+    [B, C_out, Z, Y, X] at the output grid (upsampled by `scale` = (sz, sy, sx))."""
+
+    def __init__(self, occ_channels: int, bev_channels: int, z_cells: int, scale: tuple[int, int, int],
+                 lift_channels: int = 16, fuse_channels: int = 32, out_channels: int = 16) -> None:
+        super().__init__()
+        self.z_cells = z_cells
+        # the lift: the received map (plus mask) repeated over z with a height channel, then a 3-D conv
+        self.lift = ConvBlock3d(bev_channels + 2, lift_channels)
+        self.fuse = ConvBlock3d(occ_channels + lift_channels, fuse_channels)
+        self.res = ResBlock3d(fuse_channels)
+        layers, ch = [], fuse_channels
+        for s in _factor_steps(scale):
+            nxt = max(out_channels, ch // 2)
+            layers += [nn.ConvTranspose3d(ch, nxt, kernel_size=s, stride=s, bias=False), nn.BatchNorm3d(nxt),
+                       nn.ReLU(inplace=True)]
+            ch = nxt
+        self.up = nn.Sequential(*layers)
+        self.out_channels = ch
+
+    def forward(self, occ: torch.Tensor, received: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        B, _, Z, Y, X = occ.shape
+        height = torch.linspace(0.0, 1.0, Z, dtype=occ.dtype, device=occ.device).view(1, 1, Z, 1, 1)
+        bev = torch.cat([received, mask[:, None].to(occ.dtype)], 1)  # [B, C_bev + 1, Y, X]
+        vol = torch.cat([bev[:, :, None].expand(-1, -1, Z, -1, -1), height.expand(B, 1, Z, Y, X)], 1)
+        x = self.fuse(torch.cat([occ, self.lift(vol)], 1))  # [B, fuse, Z', Y', X']
+        return self.up(self.res(x))  # [B, C_out, Z, Y, X]
+
+
+def _factor_steps(scale: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+    """Split an upsampling (sz, sy, sx) into steps of at most 2 per axis: (4, 2, 2) → (2, 2, 2), (2, 1, 1)."""
+    steps, s = [], list(scale)
+    for v in s:
+        if v < 1 or v & (v - 1):
+            raise ValueError(f"upsampling factors must be powers of two, got {scale}")
+    while any(v > 1 for v in s):
+        steps.append(tuple(2 if v > 1 else 1 for v in s))
+        s = [v // 2 if v > 1 else 1 for v in s]
+    return steps
+
+
+class OccupancyHead(nn.Module):
+    """The paper's 2-layer MLP per voxel (hidden 128, softplus) → class logits [B, classes, Z, Y, X]."""
+
+    def __init__(self, in_channels: int, num_classes: int = 7, hidden: int = 128) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Conv3d(in_channels, hidden, 1), nn.Softplus(), nn.Conv3d(hidden, num_classes, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x)

@@ -1,0 +1,78 @@
+"""Network configuration: one frozen dataclass per preset, every default commented."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from mcop_edge.runtime.grid import EgoGrid
+
+from .aar import COMPRESS_MODES
+from .dmpg import DMPGConfig
+
+
+@dataclass(frozen=True)
+class MCOPConfig:
+    preset: str = "tiny"
+    image_size: tuple[int, int] = (256, 128)  # (W, H) of every camera
+    num_cameras: int = 1
+    output_grid: EgoGrid = EgoGrid((64, 64, 16), (1.5625, 1.5625, 1.6))  # labels' grid [X, Y, Z]
+    query_downsample: tuple[int, int, int] = (2, 2, 4)  # output cells per voxel query along x, y, z
+    backbone_depth: int = 18  # ResNet-18/34/50/101
+    backbone_width: int = 16  # base width (64 = torchvision's)
+    backbone_weights: str | None = None  # local checkpoint to initialise the ResNet from
+    fpn_extra_levels: int = 0  # FPN levels beyond stride 32 (1 gives the paper's stride 64)
+    embed_dims: int = 64  # channels of FPN maps and voxel queries
+    num_heads: int = 4
+    anchors: int = 4  # reference heights per voxel query
+    image_points: int = 2  # sampling points per anchor, head and level
+    voxel_points: int = 4  # Cross-Voxel Attention points per head and z-slice
+    safe_layers: int = 2
+    ffn_dims: int = 128
+    compress: str = "aar"  # aar | avg | conv | none
+    bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)
+    aar_threshold: float = 0.5  # θ on the auxiliary occupancy probability
+    dmpg: DMPGConfig = field(default_factory=DMPGConfig)
+    lift_channels: int = 16
+    fuse_channels: int = 32
+    decoder_channels: int = 16
+    head_hidden: int = 128
+    num_classes: int = 7
+    image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # RGB, on [0, 1] images
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    def __post_init__(self) -> None:
+        if self.embed_dims % self.num_heads:
+            raise ValueError(f"embed_dims must be divisible by num_heads, got embed_dims={self.embed_dims} "
+                             f"and num_heads={self.num_heads}")
+        if self.compress not in COMPRESS_MODES:
+            raise ValueError(f"unknown compress mode {self.compress!r}; choose one of {COMPRESS_MODES}")
+        for n, d in zip(self.output_grid.shape, self.query_downsample):
+            if d < 1 or n % d:
+                raise ValueError(f"output grid {self.output_grid.shape} is not divisible by query_downsample "
+                                 f"{self.query_downsample}")
+
+    @property
+    def query_grid(self) -> EgoGrid:
+        g = self.output_grid
+        return EgoGrid(tuple(n // d for n, d in zip(g.shape, self.query_downsample)),
+                       tuple(s * d for s, d in zip(g.voxel_size, self.query_downsample)))
+
+    @property
+    def num_levels(self) -> int:
+        return 3 + self.fpn_extra_levels
+
+
+PRESETS = {
+    "tiny": MCOPConfig(),
+    "paper": MCOPConfig(preset="paper", image_size=(1600, 900), output_grid=EgoGrid((250, 250, 64), (0.4, 0.4, 0.4)),
+                        query_downsample=(2, 2, 8), backbone_depth=101, backbone_width=64, fpn_extra_levels=1,
+                        embed_dims=128, num_heads=8, safe_layers=3, ffn_dims=256, bev_channels=5,
+                        lift_channels=32, fuse_channels=64, decoder_channels=32),
+}
+
+
+def network_config(preset: str, **overrides) -> MCOPConfig:
+    """The preset's configuration with `overrides` (field=value) applied; ValueError on unknown names."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown network preset {preset!r}; choose one of {sorted(PRESETS)}")
+    return replace(PRESETS[preset], **overrides)

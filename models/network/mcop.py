@@ -1,0 +1,110 @@
+"""MCOP: the three deployable stages (encode → mask → fuse) and the swarm forward used in training,
+which is their composition with the warp and selection between every ego and its peers."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mcop_edge.runtime.bev_warp import BevGeometry
+
+from .aar import AAR
+from .backbone import FPN, ResNet
+from .cafi import CAFI, OccupancyHead, aggregate
+from .config import MCOPConfig
+from .dmpg import DMPG
+from .safe import SAFE, SAFEConfig
+
+
+class MCOP(nn.Module):
+    def __init__(self, cfg: MCOPConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        q = cfg.query_grid
+        self.backbone = ResNet(cfg.backbone_depth, cfg.backbone_width)
+        if cfg.backbone_weights:
+            self.backbone.load_local_weights(cfg.backbone_weights)
+        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_extra_levels)
+        self.safe = SAFE(SAFEConfig(query_grid=q, embed_dims=cfg.embed_dims, num_heads=cfg.num_heads,
+                                    num_levels=cfg.num_levels, anchors=cfg.anchors, image_points=cfg.image_points,
+                                    voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims))
+        self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold)
+        self.bev_geometry = BevGeometry(shape=(q.shape[1], q.shape[0]), cell=(q.voxel_size[1], q.voxel_size[0]))
+        self.dmpg = DMPG(self.aar.out_channels, self.bev_geometry, cfg.dmpg)
+        scale = (cfg.query_downsample[2], cfg.query_downsample[1], cfg.query_downsample[0])  # (z, y, x)
+        self.cafi = CAFI(cfg.embed_dims, self.aar.out_channels, q.shape[2], scale, cfg.lift_channels,
+                         cfg.fuse_channels, cfg.decoder_channels)
+        self.head = OccupancyHead(self.cafi.out_channels, cfg.num_classes, cfg.head_hidden)
+        self.register_buffer("mean", torch.tensor(cfg.image_mean).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.register_buffer("std", torch.tensor(cfg.image_std).view(1, 3, 1, 1) * 255.0, persistent=False)
+
+    # ---- the three stages (the export cuts exactly here) ------------------------------------------
+    def encode(self, images: torch.Tensor, ego_to_pixel: torch.Tensor) -> dict[str, torch.Tensor]:
+        """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
+        bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X']."""
+        B, N, H, W, _ = images.shape
+        x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float()  # [B·N, 3, H, W]
+        x = (x - self.mean) / self.std
+        feats = self.fpn(self.backbone(x))
+        occ = self.safe(feats, ego_to_pixel.float(), (W, H))
+        bev, occ_logits = self.aar(occ)
+        return {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
+
+    def mask(self, bev_feat: torch.Tensor, altitude: torch.Tensor) -> dict[str, torch.Tensor]:
+        """bev_feat [B, C_bev, Y', X'], altitude [B] m → quality, support, request [B, Y', X']."""
+        return self.dmpg(bev_feat, altitude)
+
+    def fuse(self, occ_feat: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor) -> torch.Tensor:
+        """occ_feat, the aggregated received BEV [B, C_bev, Y', X'] and its cell mask [B, Y', X'] →
+        class logits [B, classes, Z, Y, X]."""
+        return self.head(self.cafi(occ_feat, received, received_mask))
+
+    # ---- training: the whole swarm ----------------------------------------------------------------
+    def forward(self, images: torch.Tensor, ego_to_pixel: torch.Tensor, world_from_ego: torch.Tensor,
+                altitude: torch.Tensor, collaborate: bool = True) -> dict[str, torch.Tensor]:
+        """images [B, K, N, H, W, 3], ego_to_pixel [B, K, N, 4, 4], world_from_ego [B, K, 4, 4],
+        altitude [B, K]. Every UAV is an ego whose peers are the other K-1 (none without
+        `collaborate`). Returns logits [B, K, classes, Z, Y, X] and the auxiliary outputs."""
+        B, K = images.shape[:2]
+        enc = self.encode(images.flatten(0, 1), ego_to_pixel.flatten(0, 1))
+        masks = self.mask(enc["bev_feat"], altitude.flatten(0, 1))
+        occ = enc["occ_feat"].unflatten(0, (B, K))
+        bev = enc["bev_feat"].unflatten(0, (B, K))
+        support = masks["support"].unflatten(0, (B, K))
+        request = masks["request"].unflatten(0, (B, K))
+        logits, sent, cells_sent = [], [], []
+        for k in range(K):
+            feats, cells = [], []
+            for j in range(K) if collaborate else []:
+                if j == k:
+                    continue
+                f, c = self.dmpg.select(bev[:, j], support[:, j], request[:, k],
+                                        planar_src_from_dst(world_from_ego[:, k], world_from_ego[:, j]))
+                feats.append(f)
+                cells.append(c)
+            received, received_mask = aggregate(feats, cells, bev[:, k])
+            logits.append(self.fuse(occ[:, k], received, received_mask))
+            sent += feats
+            cells_sent += cells
+        return {"logits": torch.stack(logits, 1),
+                "occupancy_logits": enc["occupancy_logits"].unflatten(0, (B, K)),
+                "perception_logits": masks["perception_logits"].unflatten(0, (B, K)),
+                "transmitted": torch.stack(sent, 1) if sent else bev.new_zeros((B, 0) + bev.shape[2:]),
+                "transmitted_cells": torch.stack(cells_sent, 1) if cells_sent else request.new_zeros((B, 0) +
+                                                                                                    request.shape[2:])}
+
+
+def planar_src_from_dst(world_from_ego_dst: torch.Tensor, world_from_ego_src: torch.Tensor) -> torch.Tensor:
+    """[B, 3, 3] affine from the receiver's ego (x, y) to the sender's (the torch twin of
+    `runtime.bev_warp.src_from_dst`)."""
+    T = torch.linalg.inv(world_from_ego_src.double()) @ world_from_ego_dst.double()
+    A = torch.zeros(T.shape[0], 3, 3, dtype=torch.float64, device=T.device)
+    A[:, :2, :2] = T[:, :2, :2]
+    A[:, :2, 2] = T[:, :2, 3]
+    A[:, 2, 2] = 1.0
+    return A.to(world_from_ego_dst.dtype)
+
+
+def labels_xyz(logits: torch.Tensor) -> torch.Tensor:
+    """Class logits [..., classes, Z, Y, X] → uint8 labels [..., X, Y, Z] (the on-disk layout)."""
+    return logits.argmax(-4).transpose(-1, -3).to(torch.uint8)
