@@ -32,7 +32,9 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes: torch.Tensor | Sequence[
     _, Q, _, L, P, _ = sampling_locations.shape
     shapes = [(int(h), int(w)) for h, w in spatial_shapes]
     value_levels = value.split([h * w for h, w in shapes], dim=1)
-    grids = 2.0 * sampling_locations - 1.0  # grid_sample wants [-1, 1]
+    # grid_sample wants [-1, 1]; points far outside read zeros either way, and clamping them keeps
+    # grid_sample's index arithmetic in range (huge coordinates crash its CPU backward)
+    grids = (2.0 * sampling_locations - 1.0).clamp(-2.0, 2.0)
     sampled = []
     for lvl, (h, w) in enumerate(shapes):
         v = value_levels[lvl].flatten(2).transpose(1, 2).reshape(B * heads, head_dim, h, w)  # [B·heads, c, h, w]

@@ -43,7 +43,8 @@ class MCOP(nn.Module):
         """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
         bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X']."""
         B, N, H, W, _ = images.shape
-        x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float()  # [B·N, 3, H, W]
+        # contiguous: a channels-last-strided input makes torch 2.13's CPU conv backward segfault
+        x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float().contiguous()  # [B·N, 3, H, W]
         x = (x - self.mean) / self.std
         feats = self.fpn(self.backbone(x))
         occ = self.safe(feats, ego_to_pixel.float(), (W, H))

@@ -1,0 +1,68 @@
+"""MCOP losses: focal loss on semantics inside the supervision mask, L1 on what is transmitted
+(λ), BCE on the auxiliary occupancy logit (AAR) and on the perception map (DMPG)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from mcop_edge.runtime.classes import FREE
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    focal_gamma: float = 2.0
+    communication_weight: float = 0.01  # λ of L_com
+    occupancy_weight: float = 1.0  # auxiliary occupancy BCE
+    perception_weight: float = 0.5  # DMPG perception BCE
+    free_weight: float = 0.5  # class weight of free in the focal loss (the other classes 1)
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float,
+               class_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean focal loss over masked voxels; logits [M, classes, ...], target [M, ...] long, mask bool."""
+    logp = F.log_softmax(logits, 1)
+    logp_t = logp.gather(1, target[:, None])[:, 0]
+    loss = -((1 - logp_t.exp()) ** gamma) * logp_t
+    if class_weight is not None:
+        loss = loss * class_weight[target]
+    m = mask.to(loss.dtype)
+    return (loss * m).sum() / m.sum().clamp(min=1.0)
+
+
+def coarse_targets(semantics: torch.Tensor, observed: torch.Tensor, downsample: tuple[int, int, int]):
+    """From labels [M, X, Y, Z] and an observation mask [M, X, Y, Z]: occupancy of each voxel query
+    [M, Z', Y', X'] (any occupied voxel in its block), where that is known [M, Z', Y', X'], and the
+    observed share of each BEV cell [M, Y', X']."""
+    dx, dy, dz = downsample
+    M, X, Y, Z = semantics.shape
+    occ = (semantics != FREE).view(M, X // dx, dx, Y // dy, dy, Z // dz, dz).any(6).any(4).any(2)
+    known = observed.view(M, X // dx, dx, Y // dy, dy, Z // dz, dz).any(6).any(4).any(2)
+    share = observed.float().view(M, X // dx, dx, Y // dy, dy, Z).mean((2, 4, 5))  # [M, X', Y']
+    return occ.permute(0, 3, 2, 1), known.permute(0, 3, 2, 1), share.transpose(1, 2)
+
+
+def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision: torch.Tensor,
+              mask_camera: torch.Tensor, downsample: tuple[int, int, int], cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """out: MCOP.forward's dict for B frames × K UAVs; semantics uint8 [B, K, X, Y, Z]; supervision
+    bool [B, K, X, Y, Z] (mask_swarm when collaborating, mask_camera alone); mask_camera for the
+    perception target. Returns the total and each term."""
+    logits = out["logits"].flatten(0, 1)  # [M, classes, Z, Y, X]
+    sem = semantics.flatten(0, 1).long()
+    target = sem.permute(0, 3, 2, 1)  # [M, Z, Y, X]
+    mask = supervision.flatten(0, 1).permute(0, 3, 2, 1)
+    weight = torch.ones(logits.shape[1], device=logits.device)
+    weight[FREE] = cfg.free_weight
+    seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight)
+    occ_t, known, share = coarse_targets(sem, mask_camera.flatten(0, 1) | supervision.flatten(0, 1), downsample)
+    occ_logits = out["occupancy_logits"].flatten(0, 1)
+    occ = (F.binary_cross_entropy_with_logits(occ_logits, occ_t.float(), reduction="none") * known).sum() \
+        / known.sum().clamp(min=1)
+    cam_share = coarse_targets(sem, mask_camera.flatten(0, 1), downsample)[2]
+    perception = F.binary_cross_entropy_with_logits(out["perception_logits"].flatten(0, 1), cam_share)
+    com = out["transmitted"].abs().mean() if out["transmitted"].numel() else logits.new_zeros(())
+    total = seg + cfg.communication_weight * com + cfg.occupancy_weight * occ + cfg.perception_weight * perception
+    return {"loss": total, "seg": seg.detach(), "com": com.detach(), "occupancy": occ.detach(),
+            "perception": perception.detach()}

@@ -1,0 +1,165 @@
+"""`mcop-edge train`: Adam with a cosine schedule on the synthetic benchmark, augmentation,
+progress with loss and ETA, checkpoints with the config inside, resume, seeds; CUDA when present
+and DistributedDataParallel under `torchrun`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from mcop_edge.runtime import geometry as G
+
+from .checkpoint import read_checkpoint, save_checkpoint
+from .data.augment import AugmentConfig, augment_camera
+from .data.reader import SynthDataset
+from .network.config import network_config
+from .network.dmpg import DMPGConfig
+from .network.losses import LossConfig, mcop_loss
+from .network.mcop import MCOP
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str  # benchmark folder (mcop-edge synth)
+    out: str  # run folder: last.pt, model.pt, log.jsonl, train.json
+    preset: str = "tiny"
+    collab: bool = True  # train with peers (supervised in mask_swarm) or alone (mask_camera)
+    compress: str = "aar"
+    threshold: float = 0.8  # DMPG ξ
+    epochs: int = 6
+    lr: float = 2e-4
+    weight_decay: float = 1e-4
+    batch_frames: int = 1  # swarm frames per step (each has K UAVs)
+    seed: int = 0
+    augment: bool = True
+    max_steps: int | None = None  # stop early (smoke runs)
+    loader_workers: int = 1
+    resume: bool = False
+
+
+class SwarmTorchDataset(Dataset):
+    """SynthDataset frames as tensors, augmented per camera with the calibration kept consistent."""
+
+    def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int) -> None:
+        self.ds = SynthDataset(root, split=split)
+        if len(self.ds) == 0:
+            raise ValueError(f"{root} has no {split} frames")
+        self.augment, self.seed, self.epoch = augment, seed, 0
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        f = self.ds[i]
+        images, e2p = f.images.copy(), f.ego_to_pixel.astype(np.float64).copy()
+        if self.augment is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, i])
+            for k in range(f.num_uavs):
+                for c in range(f.num_cameras):
+                    images[k, c], K = augment_camera(images[k, c], f.intrinsics[k, c], rng, self.augment)
+                    e2p[k, c] = G.ego_to_pixel(K, f.cam_from_ego[k, c])
+        return {"images": torch.from_numpy(images), "ego_to_pixel": torch.from_numpy(e2p).float(),
+                "world_from_ego": torch.from_numpy(f.world_from_ego).float(),
+                "altitude": torch.from_numpy(f.altitude.astype(np.float32)),
+                "semantics": torch.from_numpy(f.semantics), "mask_camera": torch.from_numpy(f.mask_camera),
+                "mask_swarm": torch.from_numpy(f.mask_swarm)}
+
+
+def build_model(cfg: TrainConfig) -> MCOP:
+    net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold))
+    return MCOP(net)
+
+
+def train_step(model: MCOP, batch: dict, collab: bool, loss_cfg: LossConfig) -> dict[str, torch.Tensor]:
+    out = model(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab)
+    supervision = batch["mask_swarm"] if collab else batch["mask_camera"]
+    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], model.cfg.query_downsample, loss_cfg)
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    rank = torch.distributed.get_rank() if distributed else 0
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed)
+    sampler = DistributedSampler(data, seed=cfg.seed) if distributed else None
+    generator = torch.Generator().manual_seed(cfg.seed)
+    loader = DataLoader(data, batch_size=cfg.batch_frames, shuffle=sampler is None, sampler=sampler,
+                        num_workers=cfg.loader_workers, generator=generator, drop_last=True,
+                        persistent_workers=False)
+    model = build_model(cfg).to(device)
+    net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = len(loader)
+    total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+    step, epoch0, seconds0 = 0, 0, 0.0
+    if cfg.resume and (out / "last.pt").is_file():
+        state = read_checkpoint(out / "last.pt")
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
+        torch.set_rng_state(state["torch_rng"])
+    loss_cfg = LossConfig()
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=step, unit="step", desc=f"train {Path(cfg.out).name}",
+               disable=not progress or rank != 0)
+    start = time.perf_counter() - seconds0
+    log = (out / "log.jsonl").open("a")
+    try:
+        for epoch in range(epoch0, cfg.epochs):
+            if step >= total:
+                break
+            data.epoch = epoch
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            model.train()
+            for batch in loader:
+                if step >= total:
+                    break
+                batch = {k: v.to(device) for k, v in batch.items()}
+                losses = train_step(net, batch, cfg.collab, loss_cfg)
+                opt.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)
+                opt.step()
+                sched.step()
+                step += 1
+                row = {k: round(float(v.detach()), 5) for k, v in losses.items()}
+                bar.set_postfix(loss=row["loss"], seg=row["seg"])
+                bar.update(1)
+                if rank == 0 and (step % 10 == 0 or step == total):
+                    log.write(json.dumps({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], **row}) + "\n")
+                    log.flush()
+            if rank == 0:
+                save_checkpoint(out / "last.pt", model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
+                                step=step, epoch=epoch + 1, seconds=time.perf_counter() - start,
+                                torch_rng=torch.get_rng_state(), train=dataclasses.asdict(cfg))
+    finally:
+        bar.close()
+        log.close()
+    seconds = time.perf_counter() - start
+    summary = {"steps": step, "seconds": round(seconds, 1), "device": str(device),
+               "world_size": torch.distributed.get_world_size() if distributed else 1, "train": dataclasses.asdict(cfg)}
+    if rank == 0:
+        save_checkpoint(out / "model.pt", model, step=step, seconds=seconds, train=dataclasses.asdict(cfg))
+        (out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if distributed:
+        torch.distributed.destroy_process_group()
+    return summary
