@@ -102,6 +102,66 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"must be 'on' or 'off', got {text!r}")
+    return text == "on"
+
+
+def _unit_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number between 0 and 1, got {text!r}")
+    return v
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    tr = _need_extra("mcop_edge.models.train", "train")
+    from mcop_edge.models.data.reader import DatasetError
+
+    cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
+                         threshold=args.threshold, epochs=args.epochs, lr=args.lr, batch_frames=args.batch_frames,
+                         seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
+    if (Path(args.out) / "last.pt").exists() and not args.resume:
+        raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "
+                       "or choose another --out")
+    try:
+        summary = tr.train(cfg, progress=not args.quiet)
+    except (DatasetError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print(f"trained {summary['steps']} steps in {summary['seconds']:.0f} s on {summary['device']}; "
+          f"model: {Path(args.out) / 'model.pt'}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    ev = _need_extra("mcop_edge.models.evaluate", "train")
+    from mcop_edge.models.checkpoint import CheckpointError
+    from mcop_edge.models.data.reader import DatasetError
+
+    if args.json:
+        _check_writable_file(args.json)
+    try:
+        r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split, uavs=args.uavs,
+                                      threshold=args.threshold, max_frames=args.max_frames), progress=not args.quiet)
+    except (CheckpointError, DatasetError, ValueError) as e:
+        raise CliError(str(e)) from None
+    for name in ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm"):
+        s = r[name]
+        miou = "n/a" if s["miou"] is None else f"{100 * s['miou']:.2f}"
+        geo = "n/a" if s["geometric_iou"] is None else f"{100 * s['geometric_iou']:.2f}"
+        print(f"{name:28s} mIoU {miou:>6s}  geometric IoU {geo:>6s}")
+    cv = r["cv_bytes"]
+    print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
+          f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
+    if args.json:
+        _write_text(args.json, json.dumps(r, indent=1) + "\n")
+    return 0
+
+
 def _stats(root: Path, json_path: str | None) -> int:
     from mcop_edge.models.data.reader import DatasetError, SynthDataset
     from mcop_edge.models.data.stats import dataset_stats
@@ -181,6 +241,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead of a sheet, print class shares and observed shares of the grid per split")
     p.add_argument("--json", metavar="FILE", help="with --stats: also write them as JSON")
     p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
+                       description="Train the MCOP network: AdamW 2e-4 with a cosine schedule, augmentation, "
+                                   "checkpoints (OUT/last.pt each epoch, OUT/model.pt at the end), resume. "
+                                   "Multi-GPU: torchrun --nproc-per-node N -m mcop_edge.service.cli train ...")
+    p.add_argument("--data", required=True, help="benchmark folder (mcop-edge synth)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
+    p.add_argument("--collab", type=_on_off, default=True, help="on (default): train with peers; off: alone")
+    p.add_argument("--compress", default="aar", choices=["aar", "avg", "conv", "none"])
+    p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
+    p.add_argument("--epochs", type=positive_int, default=6)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--max-steps", type=positive_int, help="stop after this many steps (smoke runs)")
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="single-UAV vs collaborative mIoU and CV of a checkpoint")
+    p.add_argument("--data", required=True)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--split", default="val", choices=["train", "val", "test"])
+    p.add_argument("--uavs", type=positive_int, help="use the first N UAVs of each frame")
+    p.add_argument("--threshold", type=_unit_float, help="DMPG threshold ξ (default: the checkpoint's)")
+    p.add_argument("--max-frames", type=positive_int)
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
     return parser
 
 

@@ -1,0 +1,30 @@
+"""Size on the wire of one MBEV blob (DESIGN.md §5), the communication volume (CV) of a transmission.
+
+Layout (little-endian), fixed by this module until the codec lands (docs/PROTOCOL.md will specify
+the same bytes): a 32-byte header — magic "MBEV" (4), version (1), value dtype (1), cell encoding
+(1), reserved (1), sender id (2), receiver id (2), frame time µs (8), grid Y (2), grid X (2),
+channels (2), reserved (2), cell count (4) — then, for int8 values, one float32 scale per channel;
+then the cells, as a bitmap of Y·X bits or as sorted uint32 indices, whichever is smaller; then the
+values (cells × channels, fp16 = 2 bytes or int8 = 1 byte); then a CRC32 (4).
+"""
+
+from __future__ import annotations
+
+HEADER_BYTES = 32
+CRC_BYTES = 4
+VALUE_BYTES = {"fp16": 2, "int8": 1}
+
+
+def cell_bytes(cells: int, grid_cells: int) -> int:
+    """Bytes of the cell list: min(bitmap, indices)."""
+    return min((grid_cells + 7) // 8, 4 * cells)
+
+
+def blob_bytes(cells: int, channels: int, grid_cells: int, dtype: str = "fp16") -> int:
+    """Bytes of one blob carrying `cells` of `channels` values from a grid of `grid_cells` cells."""
+    if dtype not in VALUE_BYTES:
+        raise ValueError(f"unknown value dtype {dtype!r}; choose one of {sorted(VALUE_BYTES)}")
+    if not 0 <= cells <= grid_cells:
+        raise ValueError(f"cells must be in 0..{grid_cells}, got {cells}")
+    scales = 4 * channels if dtype == "int8" else 0
+    return HEADER_BYTES + scales + cell_bytes(cells, grid_cells) + cells * channels * VALUE_BYTES[dtype] + CRC_BYTES
