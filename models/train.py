@@ -127,10 +127,14 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
             if step >= total:
                 break
             data.epoch = epoch
+            generator.manual_seed(cfg.seed + epoch)  # the same batch order for an epoch, resumed or not
             if sampler is not None:
                 sampler.set_epoch(epoch)
+            skip = step - epoch * steps_per_epoch  # batches of this epoch done before a resume
             model.train()
-            for batch in loader:
+            for i, batch in enumerate(loader):
+                if i < skip:
+                    continue
                 if step >= total:
                     break
                 batch = {k: v.to(device) for k, v in batch.items()}
@@ -147,10 +151,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 if rank == 0 and (step % 10 == 0 or step == total):
                     log.write(json.dumps({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], **row}) + "\n")
                     log.flush()
+            finished = step >= (epoch + 1) * steps_per_epoch
             if rank == 0:
                 save_checkpoint(out / "last.pt", model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                                step=step, epoch=epoch + 1, seconds=time.perf_counter() - start,
-                                torch_rng=torch.get_rng_state(), train=dataclasses.asdict(cfg))
+                                step=step, epoch=epoch + 1 if finished else epoch,
+                                seconds=time.perf_counter() - start, torch_rng=torch.get_rng_state(),
+                                train=dataclasses.asdict(cfg))
     finally:
         bar.close()
         log.close()

@@ -1,0 +1,49 @@
+"""`mcop-edge train` and `mcop-edge eval` as a user runs them, on a generated benchmark."""
+
+import json
+import subprocess
+import sys
+
+import torch
+
+from mcop_edge.models.checkpoint import load_model
+
+CLI = [sys.executable, "-m", "mcop_edge.service.cli"]
+
+
+def run(*args):
+    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=600)
+
+
+def test_train_resume_and_eval(tiny_bench, tmp_path):
+    out = tmp_path / "run"
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "trained 2 steps" in r.stdout and (out / "model.pt").is_file() and (out / "last.pt").is_file()
+    model, state = load_model(out / "model.pt")
+    assert state["train"]["max_steps"] == 2 and model.cfg.compress == "aar"
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--quiet")
+    assert r.returncode == 2 and "--resume" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "3", "--epochs", "1", "--resume",
+            "--quiet")
+    assert r.returncode == 0 and "trained 3 steps" in r.stdout  # one more step after the two resumed
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 3
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--threshold", "0.6", "--json", str(tmp_path / "eval.json"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    figures = json.loads((tmp_path / "eval.json").read_text())
+    assert figures["dmpg_threshold"] == 0.6 and figures["cv_bytes"]["transmissions"] == 4 * 3
+    assert "collaborative_in_mask_swarm" in r.stdout
+
+
+def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
+    r = run("train", "--data", str(tmp_path), "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "no index.json" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--compress", "zip")
+    assert r.returncode == 2 and "invalid choice: 'zip'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--threshold", "1.5")
+    assert r.returncode == 2 and "between 0 and 1" in r.stderr
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"))
+    assert r.returncode == 2 and "not found" in r.stderr
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"), "--split", "val")
+    assert r.returncode == 2
