@@ -24,13 +24,14 @@ class EvalConfig:
     split: str = "val"
     uavs: int | None = None  # use the first N UAVs of each frame (default: all)
     threshold: float | None = None  # DMPG ξ override (default: the checkpoint's)
+    full: bool = False  # send every cell of the peers' grids (the DMPG ablation's "full")
     max_frames: int | None = None
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     model, state = load_model(cfg.checkpoint)
-    if cfg.threshold is not None:
-        model = with_threshold(model, cfg.threshold)
+    if cfg.threshold is not None or cfg.full:
+        model = with_dmpg(model, cfg.threshold, "full" if cfg.full else None)
     ds = SynthDataset(cfg.data, split=cfg.split)
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:
@@ -73,11 +74,13 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     }
 
 
-def with_threshold(model: MCOP, threshold: float) -> MCOP:
-    """The same weights with another DMPG ξ (the threshold is a pure inference setting)."""
+def with_dmpg(model: MCOP, threshold: float | None, mode: str | None) -> MCOP:
+    """The same weights with another DMPG ξ and/or mode (both are pure inference settings)."""
     from .network.dmpg import DMPG
 
-    cfg = replace(model.cfg, dmpg=replace(model.cfg.dmpg, threshold=threshold))
+    dmpg = model.cfg.dmpg
+    dmpg = replace(dmpg, threshold=dmpg.threshold if threshold is None else threshold, mode=mode or dmpg.mode)
+    cfg = replace(model.cfg, dmpg=dmpg)
     old = model.dmpg
     model.cfg = cfg
     model.dmpg = DMPG(model.aar.out_channels, model.bev_geometry, cfg.dmpg)

@@ -146,7 +146,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         _check_writable_file(args.json)
     try:
         r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split, uavs=args.uavs,
-                                      threshold=args.threshold, max_frames=args.max_frames), progress=not args.quiet)
+                                      threshold=args.threshold, full=args.full, max_frames=args.max_frames),
+                        progress=not args.quiet)
     except (CheckpointError, DatasetError, ValueError) as e:
         raise CliError(str(e)) from None
     for name in ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm"):
@@ -268,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
     p.add_argument("--uavs", type=positive_int, help="use the first N UAVs of each frame")
     p.add_argument("--threshold", type=_unit_float, help="DMPG threshold ξ (default: the checkpoint's)")
+    p.add_argument("--full", action="store_true", help="peers send every cell (no DMPG selection)")
     p.add_argument("--max-frames", type=positive_int)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--quiet", action="store_true")
