@@ -23,7 +23,7 @@ from .data.augment import AugmentConfig, augment_camera
 from .data.reader import SynthDataset
 from .network.config import network_config
 from .network.dmpg import DMPGConfig
-from .network.losses import LossConfig, mcop_loss
+from .network.losses import LossConfig, class_weights, mcop_loss
 from .network.mcop import MCOP
 
 
@@ -36,7 +36,7 @@ class TrainConfig:
     compress: str = "aar"
     threshold: float = 0.8  # DMPG ξ
     epochs: int = 6
-    lr: float = 2e-4
+    lr: float | None = None  # default: the preset's (tiny 1e-3, paper 2e-4)
     weight_decay: float = 1e-4
     batch_frames: int = 1  # swarm frames per step (each has K UAVs)
     seed: int = 0
@@ -44,6 +44,23 @@ class TrainConfig:
     max_steps: int | None = None  # stop early (smoke runs)
     loader_workers: int = 1
     resume: bool = False
+
+
+# The paper trains with 2e-4 at 8 frames per step on GPUs; the tiny preset steps on one swarm frame
+# and gets through ~1,600 steps in an hour on 2 cores, where 2e-4 had learned only "ground at the
+# bottom, free above" after an epoch (docs/RESULTS.md).
+DEFAULT_LR = {"tiny": 1e-3, "paper": 2e-4}
+
+
+def supervised_counts(ds: SynthDataset, collab: bool, frames: int = 100) -> list[int]:
+    """Voxels per class inside the supervision mask over up to `frames` frames spread over `ds`."""
+    counts = np.zeros(7, np.int64)
+    for i in np.linspace(0, len(ds) - 1, min(frames, len(ds))).astype(int):
+        scene, frame = ds.keys[i]
+        f = ds.load(scene, frame, images=False)
+        mask = f.mask_swarm if collab else f.mask_camera
+        counts += np.bincount(f.semantics[mask], minlength=7)
+    return counts.tolist()
 
 
 class SwarmTorchDataset(Dataset):
@@ -103,7 +120,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                         persistent_workers=False)
     model = build_model(cfg).to(device)
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    lr = cfg.lr if cfg.lr is not None else DEFAULT_LR[cfg.preset]
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(loader)
     total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
@@ -115,7 +133,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         sched.load_state_dict(state["scheduler"])
         step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
         torch.set_rng_state(state["torch_rng"])
-    loss_cfg = LossConfig()
+    weights = class_weights(supervised_counts(data.ds, cfg.collab))
+    loss_cfg = LossConfig(class_weight=weights)
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=step, unit="step", desc=f"train {Path(cfg.out).name}",
@@ -165,7 +184,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                "world_size": torch.distributed.get_world_size() if distributed else 1, "train": dataclasses.asdict(cfg)}
     if rank == 0:
         save_checkpoint(out / "model.pt", model, step=step, seconds=seconds, train=dataclasses.asdict(cfg))
-        (out / "train.json").write_text(json.dumps(summary, indent=1) + "\n")
+        (out / "train.json").write_text(json.dumps({**summary, "class_weight": weights, "lr": lr}, indent=1) + "\n")
     if distributed:
         torch.distributed.destroy_process_group()
     return summary

@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compress", default="aar", choices=["aar", "avg", "conv", "none"])
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
     p.add_argument("--epochs", type=positive_int, default=6)
-    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
     p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--max-steps", type=positive_int, help="stop after this many steps (smoke runs)")

@@ -17,7 +17,7 @@ class LossConfig:
     communication_weight: float = 0.01  # λ of L_com
     occupancy_weight: float = 1.0  # auxiliary occupancy BCE
     perception_weight: float = 0.5  # DMPG perception BCE
-    free_weight: float = 0.5  # class weight of free in the focal loss (the other classes 1)
+    class_weight: tuple[float, ...] | None = None  # per class (see class_weights); None: all 1
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float,
@@ -30,6 +30,15 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, g
         loss = loss * class_weight[target]
     m = mask.to(loss.dtype)
     return (loss * m).sum() / m.sum().clamp(min=1.0)
+
+
+def class_weights(counts: list[int] | torch.Tensor) -> tuple[float, ...]:
+    """Inverse-log-frequency weights 1 / ln(1.1 + f_c), scaled to mean 1, from voxel counts per class
+    (free dominates the supervised voxels about 9 to 1; unweighted, a model first learns "bottom
+    layer ground, all else free" and stays there for an epoch and more)."""
+    c = torch.as_tensor(counts, dtype=torch.float64)
+    w = 1.0 / torch.log(1.1 + c / c.sum().clamp(min=1.0))
+    return tuple(float(x) for x in w / w.mean())
 
 
 def coarse_targets(semantics: torch.Tensor, observed: torch.Tensor, downsample: tuple[int, int, int]):
@@ -53,8 +62,7 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     sem = semantics.flatten(0, 1).long()
     target = sem.permute(0, 3, 2, 1)  # [M, Z, Y, X]
     mask = supervision.flatten(0, 1).permute(0, 3, 2, 1)
-    weight = torch.ones(logits.shape[1], device=logits.device)
-    weight[FREE] = cfg.free_weight
+    weight = None if cfg.class_weight is None else torch.tensor(cfg.class_weight, device=logits.device)
     seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight)
     occ_t, known, share = coarse_targets(sem, mask_camera.flatten(0, 1) | supervision.flatten(0, 1), downsample)
     occ_logits = out["occupancy_logits"].flatten(0, 1)
