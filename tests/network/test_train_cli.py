@@ -1,9 +1,11 @@
 """`mcop-edge train` and `mcop-edge eval` as a user runs them, on a generated benchmark."""
 
 import json
+import os
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from mcop_edge.models.checkpoint import load_model
@@ -47,3 +49,16 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "not found" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"), "--split", "val")
     assert r.returncode == 2
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_train_with_distributed_data_parallel(tiny_bench, tmp_path):
+    """DistributedDataParallel on CPU (gloo): two ranks, each on its half of the frames."""
+    out = tmp_path / "ddp"
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                        "29517", "-m", "mcop_edge.service.cli", "train", "--data", tiny_bench["out"], "--out", str(out),
+                        "--max-steps", "1", "--epochs", "1", "--quiet"], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "train.json").read_text())
+    assert summary["world_size"] == 2 and summary["steps"] == 1
