@@ -96,10 +96,12 @@ def build_model(cfg: TrainConfig) -> MCOP:
     return MCOP(net)
 
 
-def train_step(model: MCOP, batch: dict, collab: bool, loss_cfg: LossConfig) -> dict[str, torch.Tensor]:
-    out = model(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab)
+def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Loss of one batch; `net` is the MCOP model or its DistributedDataParallel wrapper."""
+    out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab)
     supervision = batch["mask_swarm"] if collab else batch["mask_camera"]
-    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], model.cfg.query_downsample, loss_cfg)
+    downsample = getattr(net, "module", net).cfg.query_downsample
+    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], downsample, loss_cfg)
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
