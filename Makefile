@@ -13,9 +13,12 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[train,dev]"
 	touch $(STAMP)
 
-# The main job, until the collaborative demo lands: the default tiny benchmark plus a contact sheet.
+# The main job, until the collaborative daemon demo lands: the default tiny benchmark plus a contact
+# sheet, then the bundled model alone and with its peers on the first validation frames.
 demo: $(STAMP)
 	$(BIN)/mcop-edge synth --out data/tiny --preset tiny --overwrite --preview --json data/tiny-synth.json
+	$(BIN)/mcop-edge eval --data data/tiny --checkpoint models/zoo/tiny/model.pt --max-frames 10 \
+		--json data/tiny-eval.json
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
