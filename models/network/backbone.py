@@ -11,6 +11,13 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _shortcut(in_ch: int, out_ch: int, stride: int, norm_layer: type[nn.Module]) -> nn.Module | None:
+    """The projection of a residual block's input when its shape changes (torchvision's `downsample`)."""
+    if stride == 1 and in_ch == out_ch:
+        return None
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), norm_layer(out_ch))
+
+
 class BasicBlock(nn.Module):
     expansion = 1
 
@@ -22,9 +29,7 @@ class BasicBlock(nn.Module):
         self.conv2 = nn.Conv2d(width, out_ch, 3, 1, 1, bias=False)
         self.bn2 = norm_layer(out_ch)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), norm_layer(out_ch))
+        self.downsample = _shortcut(in_ch, out_ch, stride, norm_layer)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
@@ -45,9 +50,7 @@ class Bottleneck(nn.Module):
         self.conv3 = nn.Conv2d(width, out_ch, 1, bias=False)
         self.bn3 = norm_layer(out_ch)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = None
-        if stride != 1 or in_ch != out_ch:
-            self.downsample = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride, bias=False), norm_layer(out_ch))
+        self.downsample = _shortcut(in_ch, out_ch, stride, norm_layer)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         identity = x if self.downsample is None else self.downsample(x)
