@@ -41,16 +41,23 @@ def class_weights(counts: list[int] | torch.Tensor) -> tuple[float, ...]:
     return tuple(float(x) for x in w / w.mean())
 
 
-def coarse_targets(semantics: torch.Tensor, observed: torch.Tensor, downsample: tuple[int, int, int]):
+def coarse_occupancy(semantics: torch.Tensor, observed: torch.Tensor,
+                     downsample: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """From labels [M, X, Y, Z] and an observation mask [M, X, Y, Z]: occupancy of each voxel query
-    [M, Z', Y', X'] (any occupied voxel in its block), where that is known [M, Z', Y', X'], and the
-    observed share of each BEV cell [M, Y', X']."""
+    [M, Z', Y', X'] (any occupied voxel in its block) and where that is known [M, Z', Y', X']."""
     dx, dy, dz = downsample
     M, X, Y, Z = semantics.shape
-    occ = (semantics != FREE).view(M, X // dx, dx, Y // dy, dy, Z // dz, dz).any(6).any(4).any(2)
-    known = observed.view(M, X // dx, dx, Y // dy, dy, Z // dz, dz).any(6).any(4).any(2)
-    share = observed.float().view(M, X // dx, dx, Y // dy, dy, Z).mean((2, 4, 5))  # [M, X', Y']
-    return occ.permute(0, 3, 2, 1), known.permute(0, 3, 2, 1), share.transpose(1, 2)
+    blocks = (M, X // dx, dx, Y // dy, dy, Z // dz, dz)
+    occ = (semantics != FREE).view(blocks).any(6).any(4).any(2)
+    known = observed.view(blocks).any(6).any(4).any(2)
+    return occ.permute(0, 3, 2, 1), known.permute(0, 3, 2, 1)
+
+
+def observed_share(observed: torch.Tensor, downsample: tuple[int, int, int]) -> torch.Tensor:
+    """Share of the voxels of each BEV cell's pillar that are observed: [M, X, Y, Z] → [M, Y', X']."""
+    dx, dy, _ = downsample
+    M, X, Y, Z = observed.shape
+    return observed.float().view(M, X // dx, dx, Y // dy, dy, Z).mean((2, 4, 5)).transpose(1, 2)
 
 
 def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision: torch.Tensor,
@@ -64,11 +71,12 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     mask = supervision.flatten(0, 1).permute(0, 3, 2, 1)
     weight = None if cfg.class_weight is None else torch.tensor(cfg.class_weight, device=logits.device)
     seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight)
-    occ_t, known, share = coarse_targets(sem, mask_camera.flatten(0, 1) | supervision.flatten(0, 1), downsample)
+    cameras = mask_camera.flatten(0, 1)
+    occ_t, known = coarse_occupancy(sem, cameras | supervision.flatten(0, 1), downsample)
     occ_logits = out["occupancy_logits"].flatten(0, 1)
     occ = (F.binary_cross_entropy_with_logits(occ_logits, occ_t.float(), reduction="none") * known).sum() \
         / known.sum().clamp(min=1)
-    cam_share = coarse_targets(sem, mask_camera.flatten(0, 1), downsample)[2]
+    cam_share = observed_share(cameras, downsample)
     perception = F.binary_cross_entropy_with_logits(out["perception_logits"].flatten(0, 1), cam_share)
     com = out["transmitted"].abs().mean() if out["transmitted"].numel() else logits.new_zeros(())
     total = seg + cfg.communication_weight * com + cfg.occupancy_weight * occ + cfg.perception_weight * perception

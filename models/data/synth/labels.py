@@ -9,6 +9,7 @@ the voxel holding the surface are observed, everything behind it or outside the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -40,11 +41,19 @@ def semantics(vol: Volume, grid: EgoGrid, world_from_ego: np.ndarray) -> np.ndar
     return out
 
 
+@lru_cache(maxsize=4)
+def _centres(grid: EgoGrid) -> np.ndarray:
+    """Voxel centres [V, 3] of a grid, computed once (observed() runs twice per UAV and frame)."""
+    c = np.ascontiguousarray(grid.centers().reshape(-1, 3))
+    c.setflags(write=False)
+    return c
+
+
 def observed(grid: EgoGrid, world_from_ego: np.ndarray, views: list[DepthView],
              already: np.ndarray | None = None) -> np.ndarray:
     """bool [X, Y, Z]: voxels of the grid at `world_from_ego` that any of `views` observes, or that
     `already` [X, Y, Z] marks as observed (those are not tested again)."""
-    centres = np.ascontiguousarray(grid.centers().reshape(-1, 3))  # ego [V, 3]
+    centres = _centres(grid)  # ego [V, 3]
     half = np.asarray(grid.voxel_size, np.float64) / 2.0
     seen = np.zeros(centres.shape[0], bool) if already is None else already.reshape(-1).copy()
     for view in views:
