@@ -163,6 +163,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    to_onnx = _need_extra("mcop_edge.export.to_onnx", "train")
+    return to_onnx.run(args, f"{PROG} export")
+
+
 def _stats(root: Path, json_path: str | None) -> int:
     from mcop_edge.models.data.reader import DatasetError, SynthDataset
     from mcop_edge.models.data.stats import dataset_stats
@@ -274,6 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    from mcop_edge.export.options import DESCRIPTION, add_arguments
+
+    p = sub.add_parser("export", help="split a checkpoint into encoder/mask/fusion ONNX graphs + manifest",
+                       description=DESCRIPTION)
+    add_arguments(p)
+    p.set_defaults(func=cmd_export)
     return parser
 
 

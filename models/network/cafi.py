@@ -48,6 +48,8 @@ class CAFI(nn.Module):
                  lift_channels: int = 16, fuse_channels: int = 32, out_channels: int = 16) -> None:
         super().__init__()
         self.z_cells = z_cells
+        height = torch.linspace(0.0, 1.0, z_cells).view(1, 1, z_cells, 1, 1)  # the height channel of the lift
+        self.register_buffer("height", height, persistent=False)
         # the lift: the received map (plus mask) repeated over z with a height channel, then a 3-D conv
         self.lift = ConvBlock3d(bev_channels + 2, lift_channels)
         self.fuse = ConvBlock3d(occ_channels + lift_channels, fuse_channels)
@@ -63,9 +65,8 @@ class CAFI(nn.Module):
 
     def forward(self, occ: torch.Tensor, received: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         B, _, Z, Y, X = occ.shape
-        height = torch.linspace(0.0, 1.0, Z, dtype=occ.dtype, device=occ.device).view(1, 1, Z, 1, 1)
         bev = torch.cat([received, mask[:, None].to(occ.dtype)], 1)  # [B, C_bev + 1, Y, X]
-        vol = torch.cat([bev[:, :, None].expand(-1, -1, Z, -1, -1), height.expand(B, 1, Z, Y, X)], 1)
+        vol = torch.cat([bev[:, :, None].expand(-1, -1, Z, -1, -1), self.height.to(occ.dtype).expand(B, 1, Z, Y, X)], 1)
         x = self.fuse(torch.cat([occ, self.lift(vol)], 1))  # [B, fuse, Z', Y', X']
         return self.up(self.res(x))  # [B, C_out, Z, Y, X]
 

@@ -60,3 +60,30 @@ def test_torch_warp_is_differentiable():
     A = torch.tensor(affine([0, 0, 0], 0.1, [3, -2, 0], -0.4))[None]
     TW.warp_features(src, GEOM, A).sum().backward()
     assert src.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("mode", ["dmpg", "full"])
+def test_runtime_selection_and_aggregation_equal_the_training_code(mode):
+    from mcop_edge.models.network.cafi import aggregate
+    from mcop_edge.models.network.dmpg import DMPG, DMPGConfig
+    from mcop_edge.runtime import collab
+
+    rng = np.random.default_rng(5)
+    dmpg = DMPG(4, GEOM, DMPGConfig(mode=mode))
+    ego_request = rng.random((16, 16)) < 0.6
+    feats_np, cells_np, feats_t, cells_t = [], [], [], []
+    for pos, yaw in (([6.0, -3.0, 0], 0.4), ([-9.0, 5.0, 0], -1.2)):
+        bev = rng.standard_normal((4, 16, 16)).astype(np.float32)
+        support = rng.random((16, 16)) < 0.5
+        A = affine([0, 0, 0], 0.1, pos, yaw)
+        f, c = collab.select(bev, support, ego_request, GEOM, A, mode)
+        ft, ct = dmpg.select(torch.from_numpy(bev)[None], torch.from_numpy(support)[None],
+                             torch.from_numpy(ego_request)[None], torch.from_numpy(A).float()[None])
+        assert np.array_equal(c, ct[0].numpy()) and c.any() and not c.all()
+        assert np.allclose(f, ft[0].numpy(), atol=1e-5)
+        feats_np.append(f), cells_np.append(c), feats_t.append(ft), cells_t.append(ct)
+    received, mask = collab.aggregate(feats_np, cells_np, (4, 16, 16))
+    received_t, mask_t = aggregate(feats_t, cells_t, feats_t[0])
+    assert np.array_equal(mask, mask_t[0].numpy()) and np.allclose(received, received_t[0].numpy(), atol=1e-5)
+    empty, none = collab.aggregate([], [], (4, 16, 16))
+    assert not empty.any() and not none.any() and empty.shape == (4, 16, 16)

@@ -106,7 +106,9 @@ def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
 
 
 def test_drone_side_imports_neither_torch_nor_numba():
-    code = ("import sys; import mcop_edge.runtime.metrics, mcop_edge.runtime.geometry, mcop_edge.service.cli;"
+    code = ("import sys; import mcop_edge.runtime.metrics, mcop_edge.runtime.geometry, mcop_edge.runtime.engine,"
+            "mcop_edge.runtime.pipeline, mcop_edge.runtime.manifest, mcop_edge.service.cli;"
+            "mcop_edge.service.cli.build_parser();"
             "bad = [m for m in ('torch', 'onnx', 'numba', 'mcop_edge.models') if m in sys.modules];"
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

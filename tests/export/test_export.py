@@ -1,0 +1,249 @@
+"""The ONNX export: standard operators only, checker, manifest = graphs, parity with PyTorch (a
+random-init tiny model and the bundled one), clear errors for bad checkpoints and damaged graphs."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import TensorProto, helper
+
+from mcop_edge.export import verify
+from mcop_edge.export.to_onnx import ExportConfig, export, model_fingerprint
+from mcop_edge.models.checkpoint import load_model, save_checkpoint
+from mcop_edge.models.data.reader import SynthDataset
+from mcop_edge.models.network.config import network_config
+from mcop_edge.models.network.mcop import MCOP
+from mcop_edge.runtime.engine import Engine, EngineOptions
+from mcop_edge.runtime.manifest import GRAPH_NAMES, ModelError
+from mcop_edge.runtime.pipeline import predict_swarm
+
+REPO = Path(__file__).resolve().parents[2]
+BUNDLED = REPO / "models" / "zoo" / "tiny"
+ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32"}
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(3)
+    path = tmp_path_factory.mktemp("ckpt") / "model.pt"
+    save_checkpoint(path, MCOP(network_config("tiny")).eval(), step=0)
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(checkpoint, val_bench, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export") / "random"
+    manifest = export(ExportConfig(checkpoint=str(checkpoint), out=str(out), data=val_bench["out"], parity_frames=1),
+                      log=lambda *_: None)
+    return out, manifest
+
+
+def _swarm_parity(model: MCOP, engine: Engine, frame) -> float:
+    """Share of identical labels between the graph chain and the torch forward with peers."""
+    with torch.no_grad():
+        ref = model(torch.from_numpy(frame.images)[None], torch.from_numpy(frame.ego_to_pixel).float()[None],
+                    torch.from_numpy(frame.world_from_ego).float()[None],
+                    torch.from_numpy(frame.altitude.astype(np.float32))[None])["logits"][0]
+    ref_labels = ref.argmax(1).permute(0, 3, 2, 1).numpy()  # [K, X, Y, Z]
+    got = predict_swarm(engine, frame.images, frame.ego_to_pixel.astype(np.float32), frame.world_from_ego,
+                        frame.altitude)
+    return float(np.mean([g["labels"] == r for g, r in zip(got, ref_labels)]))
+
+
+def test_only_standard_operators_and_4d_grid_sample(exported):
+    out, _ = exported
+    for name in GRAPH_NAMES:
+        model = onnx.load(str(out / f"{name}.onnx"))
+        assert {imp.domain for imp in model.opset_import} <= {"", "ai.onnx"}
+        assert all(imp.version >= 17 for imp in model.opset_import)
+        assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}, name
+        inferred = onnx.shape_inference.infer_shapes(model).graph
+        ranks = {v.name: len(v.type.tensor_type.shape.dim) for v in list(inferred.value_info) + list(inferred.input)}
+        grid_samples = [n for n in model.graph.node if n.op_type == "GridSample"]
+        assert all(ranks[n.input[0]] == 4 for n in grid_samples)
+        assert (name == "encoder") == bool(grid_samples)  # deformable attention lives in the encoder
+        onnx.checker.check_model(model, full_check=True)
+        assert not list(out.glob("*.data")) and not list(out.glob(".export-*"))  # self-contained, no leftovers
+
+
+def test_manifest_matches_the_graphs(exported):
+    out, manifest = exported
+    on_disk = json.loads((out / "manifest.json").read_text())
+    assert on_disk["graphs"] == manifest["graphs"]
+    for name in GRAPH_NAMES:
+        spec = manifest["graphs"][name]
+        data = (out / spec["file"]).read_bytes()
+        assert spec["sha256"] == hashlib.sha256(data).hexdigest() and spec["bytes"] == len(data)
+        sess = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+        for kind, actual in (("inputs", sess.get_inputs()), ("outputs", sess.get_outputs())):
+            assert [{"name": a.name, "dtype": ORT_TYPES[a.type], "shape": list(a.shape)} for a in actual] == spec[kind]
+        props = {p.key: p.value for p in onnx.load(str(out / spec["file"])).metadata_props}
+        assert props["mcop_edge.graph"] == name and props["mcop_edge.preset"] == "tiny"
+        assert props["mcop_edge.model_fingerprint"] == manifest["model_fingerprint"]
+        assert json.loads(props["mcop_edge.quality"])["threshold"] == 0.8
+        assert [c["name"] for c in json.loads(props["mcop_edge.classes"])][-1] == "free"
+    assert manifest["cameras"]["names"] == ["front"] and manifest["cameras"]["image_size"] == [256, 128]
+    enc = manifest["graphs"]["encoder"]["inputs"]
+    assert enc[0] == {"name": "images", "dtype": "uint8", "shape": [1, 128, 256, 3]}
+
+
+def test_parity_report_within_tolerance(exported):
+    _, manifest = exported
+    p = manifest["parity"]
+    assert len(p["stage"]) == 1 + 4  # one random input, 4 UAVs of one val frame
+    assert p["worst_stage"]["bev_feat_rel_err"] < 1e-4 and p["worst_stage"]["logits_rel_err"] < 1e-4
+    assert p["worst_stage"]["label_agreement"] >= 0.999
+    assert p["worst_chain"]["collaborative_label_agreement"] >= 0.999
+    assert p["worst_chain"]["cells_agreement"] >= 0.999
+
+
+def test_graph_chain_equals_torch_forward(exported, checkpoint, val_bench):
+    out, _ = exported
+    model, _ = load_model(checkpoint)
+    frame = SynthDataset(val_bench["out"], split="val")[0]
+    assert _swarm_parity(model, Engine(out), frame) >= 0.999
+
+
+def test_bundled_model_graphs_match_its_checkpoint(val_bench):
+    model, _ = load_model(BUNDLED / "model.pt")
+    engine = Engine(BUNDLED)
+    assert engine.manifest.fingerprint == model_fingerprint(model)
+    assert engine.manifest.raw["parity"]["worst_chain"]["collaborative_label_agreement"] >= 0.999
+    frame = SynthDataset(val_bench["out"], split="train")[0]
+    assert _swarm_parity(model, engine, frame) >= 0.999
+
+
+def test_check_graph_rejects_contrib_ops_and_5d_grid_sample(tmp_path):
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1, 2, 2, 2])
+    g5 = helper.make_tensor_value_info("g", TensorProto.FLOAT, [1, 2, 2, 2, 3])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 1, 2, 2, 2])
+    five_d = helper.make_model(helper.make_graph([helper.make_node("GridSample", ["x", "g"], ["y"])], "g5",
+                                                 [x, g5], [y]), opset_imports=[helper.make_opsetid("", 20)])
+    onnx.save(five_d, tmp_path / "five.onnx")
+    with pytest.raises(verify.ExportError, match="4-D GridSample"):
+        verify.check_graph(tmp_path / "five.onnx")
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [2])
+    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [2])
+    contrib = helper.make_model(helper.make_graph([helper.make_node("FastGelu", ["a"], ["b"], domain="com.microsoft")],
+                                                  "c", [a], [b]),
+                                opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)])
+    onnx.save(contrib, tmp_path / "contrib.onnx")
+    with pytest.raises(verify.ExportError, match="non-standard operators"):
+        verify.check_graph(tmp_path / "contrib.onnx")
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for f in src.iterdir():
+        (dst / f.name).write_bytes(f.read_bytes())
+    return dst
+
+
+def test_damaged_graphs_and_manifests_give_clear_errors(exported, tmp_path):
+    out, _ = exported
+    m = _copy(out, tmp_path / "truncated")
+    data = (m / "fusion.onnx").read_bytes()
+    (m / "fusion.onnx").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelError, match="fusion.onnx has sha256 .* damaged"):
+        Engine(m)
+    with pytest.raises(ModelError, match="onnxruntime cannot load .*fusion.onnx"):
+        Engine(m, EngineOptions(check_sha256=False))
+    (m / "fusion.onnx").unlink()
+    with pytest.raises(ModelError, match="fusion graph .* not found"):
+        Engine(m)
+    m2 = _copy(out, tmp_path / "manifest")
+    (m2 / "manifest.json").write_text("{not json")
+    with pytest.raises(ModelError, match="not valid JSON"):
+        Engine(m2)
+    raw = json.loads((out / "manifest.json").read_text())
+    (m2 / "manifest.json").write_text(json.dumps({**raw, "format": "mcop-edge-manifest/9"}))
+    with pytest.raises(ModelError, match="this version reads mcop-edge-manifest/1"):
+        Engine(m2)
+    del raw["graphs"]["mask"]
+    (m2 / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(ModelError, match="missing field 'mask'"):
+        Engine(m2)
+    with pytest.raises(ModelError, match="manifest.json not found"):
+        Engine(tmp_path)
+    with pytest.raises(ModelError, match="not available"):
+        Engine(out, EngineOptions(providers=("NoSuchExecutionProvider",)))
+
+
+def test_engine_validates_inputs(exported):
+    engine = Engine(exported[0])
+    e2p = np.eye(4, dtype=np.float32)[None]
+    with pytest.raises(ValueError, match="images.*shape"):
+        engine.encode(np.zeros((1, 64, 64, 3), np.uint8), e2p)
+    with pytest.raises(ValueError, match="must be uint8"):
+        engine.encode(np.zeros((1, 128, 256, 3), np.float32), e2p)
+    with pytest.raises(ValueError, match="NaN"):
+        engine.encode(np.zeros((1, 128, 256, 3), np.uint8), e2p * np.nan)
+    with pytest.raises(ValueError, match="altitude"):
+        engine.mask(np.zeros((8, 32, 32), np.float32), -3.0)
+    with pytest.raises(ValueError, match="no output"):
+        engine.fuse(np.zeros((64, 4, 32, 32), np.float32), np.zeros((8, 32, 32), np.float32), np.zeros((32, 32)),
+                    outputs=("probabilities",))
+
+
+def test_failed_export_keeps_the_previous_one(exported, checkpoint, tmp_path, monkeypatch):
+    out = _copy(exported[0], tmp_path / "model")
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    monkeypatch.setattr(verify, "REL_TOL", 0.0)  # no graph can meet a zero tolerance
+    with pytest.raises(verify.ExportError, match="parity failed"):
+        export(ExportConfig(checkpoint=str(checkpoint), out=str(out)), log=lambda *_: None)
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+
+
+def _cli(*args, script=False):
+    cmd = [sys.executable, str(REPO / "export" / "to_onnx.py")] if script else [sys.executable, "-m",
+                                                                                "mcop_edge.service.cli", "export"]
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def test_cli_errors(checkpoint, tmp_path):
+    other = tmp_path / "other.pt"
+    torch.save({"format": "mcop-edge-checkpoint/0", "model": {}}, other)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    out = tmp_path / "out"
+    cases = [(["--checkpoint", str(tmp_path / "missing.pt")], "not found"),
+             (["--checkpoint", str(other)], "this version reads mcop-edge-checkpoint/1"),
+             (["--checkpoint", str(tmp_path / "junk.pt")], "cannot be read"),
+             (["--checkpoint", str(checkpoint), "--opset", "13"], "opset must be in 17..20"),
+             (["--checkpoint", str(checkpoint), "--int8"], "--int8 needs --data"),
+             (["--checkpoint", str(checkpoint), "--parity-frames", "0"], "positive integer")]
+    for args, message in cases:
+        r = _cli(*args, "--out", str(out))
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert not out.exists()
+
+
+def test_script_exports_and_prints_the_report(checkpoint, tmp_path):
+    r = _cli("--checkpoint", str(checkpoint), "--out", str(tmp_path / "m"), "--json", str(tmp_path / "r.json"),
+             script=True)
+    assert r.returncode == 0, r.stderr
+    assert "parity (worst of 1 inputs)" in r.stdout and "mcop-edge serve --models" in r.stdout
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["export"]["opset"] == 17 and sorted(p.name for p in (tmp_path / "m").iterdir()) == [
+        "encoder.onnx", "fusion.onnx", "manifest.json", "mask.onnx"]
+
+
+def test_int8_export_quantizes_convolutions_with_standard_qdq(checkpoint, val_bench, tmp_path):
+    out = tmp_path / "int8"
+    manifest = export(ExportConfig(checkpoint=str(checkpoint), out=str(out), data=val_bench["out"],
+                                   precision="int8", parity_frames=1, calibration_frames=1, eval_frames=1),
+                      log=lambda *_: None)
+    assert manifest["precision"] == "int8"
+    ops = manifest["structure"]["encoder"]["ops"]
+    assert ops.get("QuantizeLinear", 0) > 10 and ops.get("DequantizeLinear", 0) > 10
+    check = manifest["precision_check"]
+    assert check["runs_on_cpu"] and 0.0 <= check["miou_alone"] <= 100.0 and check["label_agreement_with_fp32"] > 0.5
+    engine = Engine(out)  # loads and matches its manifest
+    assert engine.manifest.precision == "int8"
