@@ -249,8 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
-                       description="Train the MCOP network: AdamW 2e-4 with a cosine schedule, augmentation, "
-                                   "checkpoints (OUT/last.pt each epoch, OUT/model.pt at the end), resume. "
+                       description="Train the MCOP network: AdamW (peak lr: tiny 1e-3, paper 2e-4) with a cosine "
+                                   "schedule, augmentation, checkpoints (OUT/last.pt each epoch, OUT/model.pt at "
+                                   "the end), resume. "
                                    "Multi-GPU: torchrun --nproc-per-node N -m mcop_edge.service.cli train ...")
     p.add_argument("--data", required=True, help="benchmark folder (mcop-edge synth)")
     p.add_argument("--out", required=True, help="run folder")
