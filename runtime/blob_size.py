@@ -1,7 +1,7 @@
 """Size on the wire of one MBEV blob (DESIGN.md §5), the communication volume (CV) of a transmission.
 
-Layout (little-endian), fixed by this module until the codec lands (docs/PROTOCOL.md will specify
-the same bytes): a 32-byte header — magic "MBEV" (4), version (1), value dtype (1), cell encoding
+Layout (little-endian; runtime/codec.py writes exactly these bytes and docs/PROTOCOL.md specifies
+them): a 32-byte header — magic "MBEV" (4), version (1), value dtype (1), cell encoding
 (1), reserved (1), sender id (2), receiver id (2), frame time µs (8), grid Y (2), grid X (2),
 channels (2), reserved (2), cell count (4) — then, for int8 values, one float32 scale per channel;
 then the cells, as a bitmap of Y·X bits or as sorted uint32 indices, whichever is smaller; then the
