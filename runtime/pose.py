@@ -73,6 +73,39 @@ def quaternion_to_rotation(q: tuple[float, float, float, float]) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) with w ≥ 0 of a rotation [3, 3]."""
+    m = np.asarray(R, dtype=np.float64)
+    t = np.trace(m)
+    candidates = [t, m[0, 0], m[1, 1], m[2, 2]]
+    i = int(np.argmax(candidates))
+    if i == 0:
+        w = np.sqrt(1.0 + t) / 2
+        q = [w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)]
+    else:
+        j, k = (i % 3) + 1, ((i + 1) % 3) + 1  # the cyclic successors of axis i (1-based x, y, z)
+        a, b, c = i - 1, j - 1, k - 1
+        v = np.sqrt(1.0 + m[a, a] - m[b, b] - m[c, c]) / 2
+        q = [0.0] * 4
+        q[0] = (m[c, b] - m[b, c]) / (4 * v)
+        q[i], q[j], q[k] = v, (m[a, b] + m[b, a]) / (4 * v), (m[a, c] + m[c, a]) / (4 * v)
+    q = np.array(q)
+    return q if q[0] >= 0 else -q
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, f: float) -> np.ndarray:
+    """Spherical interpolation between unit quaternions, f in [0, 1], along the shorter arc."""
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:  # nearly equal: linear is exact enough and avoids dividing by sin ≈ 0
+        q = q0 + f * (q1 - q0)
+    else:
+        theta = np.arccos(d)
+        q = (np.sin((1 - f) * theta) * q0 + np.sin(f * theta) * q1) / np.sin(theta)
+    return q / np.linalg.norm(q)
+
+
 def ned_euler_to_rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """NED-from-FRD rotation of MAVLink ATTITUDE angles (Z-Y-X: yaw clockwise from north, pitch nose
     up, roll right wing down)."""
@@ -106,6 +139,23 @@ def geodetic_to_enu(lat_deg: float, lon_deg: float, alt_m: float,
     sl, cl, sp, cp = np.sin(lon0), np.cos(lon0), np.sin(lat0), np.cos(lat0)
     R = np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
     return R @ d
+
+
+def enu_to_geodetic(enu: np.ndarray, origin: tuple[float, float, float]) -> tuple[float, float, float]:
+    """(lat°, lon°, alt m) of ENU metres in the tangent plane at `origin` (inverse of `geodetic_to_enu`)."""
+    lat0, lon0 = np.radians(origin[0]), np.radians(origin[1])
+    sl, cl, sp, cp = np.sin(lon0), np.cos(lon0), np.sin(lat0), np.cos(lat0)
+    R = np.array([[-sl, cl, 0.0], [-sp * cl, -sp * sl, cp], [cp * cl, cp * sl, sp]])
+    x, y, z = geodetic_to_ecef(*origin) + R.T @ np.asarray(enu, dtype=np.float64)
+    lon = np.arctan2(y, x)
+    p = np.hypot(x, y)
+    lat = np.arctan2(z, p * (1 - WGS84_E2))
+    for _ in range(5):  # fixed-point iteration converges to < 1 mm in a few steps at these altitudes
+        n = WGS84_A / np.sqrt(1 - WGS84_E2 * np.sin(lat) ** 2)
+        alt = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1 - WGS84_E2 * n / (n + alt)))
+    n = WGS84_A / np.sqrt(1 - WGS84_E2 * np.sin(lat) ** 2)
+    return float(np.degrees(lat)), float(np.degrees(lon)), float(p / np.cos(lat) - n)
 
 
 # ---- cameras ----------------------------------------------------------------------------------

@@ -168,6 +168,36 @@ def cmd_export(args: argparse.Namespace) -> int:
     return to_onnx.run(args, f"{PROG} export")
 
 
+def _floats(n: int, what: str):
+    """An argparse type: `n` comma-separated numbers."""
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != n or not all(abs(v) < float("inf") for v in values):
+            raise argparse.ArgumentTypeError(f"{what} must be {n} comma-separated numbers, got {text!r}")
+        return values
+
+    return parse
+
+
+def cmd_sim_autopilot(args: argparse.Namespace) -> int:
+    from mcop_edge.service import sim_autopilot as sim
+
+    try:
+        traj = sim.Trajectory(kind=args.trajectory, center=args.center, altitude=args.altitude, radius=args.radius,
+                              speed=args.speed, yaw_deg=args.yaw, length=args.length, spacing=args.spacing,
+                              lanes=args.lanes)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    try:
+        return sim.run(args.connect, traj, args.origin, args.system_id, args.rate, args.duration)
+    except OSError as e:
+        raise CliError(f"cannot use {args.connect}: {e}") from None
+
+
 def _stats(root: Path, json_path: str | None) -> int:
     from mcop_edge.models.data.reader import DatasetError, SynthDataset
     from mcop_edge.models.data.stats import dataset_stats
@@ -287,6 +317,26 @@ def build_parser() -> argparse.ArgumentParser:
                        description=DESCRIPTION)
     add_arguments(p)
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("sim-autopilot", help="a simulated MAVLink 2 autopilot flying a trajectory",
+                       description="Send HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED and GLOBAL_POSITION_INT of a "
+                                   "simulated flight; honours MAV_CMD_SET_MESSAGE_INTERVAL.")
+    p.add_argument("--connect", default="udpout:127.0.0.1:14551", help="pymavlink connection string")
+    p.add_argument("--trajectory", default="hover", choices=["hover", "orbit", "lawnmower"])
+    p.add_argument("--origin", type=_floats(3, "--origin"), default=(47.397742, 8.545594, 488.0),
+                   help="geodetic origin of the world frame: lat,lon,alt (GLOBAL_POSITION_INT is relative to it)")
+    p.add_argument("--center", type=_floats(2, "--center"), default=(0.0, 0.0), help="ENU x,y of the trajectory")
+    p.add_argument("--altitude", type=float, default=55.0, help="metres above the origin")
+    p.add_argument("--radius", type=float, default=30.0, help="orbit radius, m")
+    p.add_argument("--speed", type=float, default=5.0, help="m/s")
+    p.add_argument("--yaw", type=float, default=0.0, help="hover heading, degrees counter-clockwise from east")
+    p.add_argument("--length", type=float, default=80.0, help="lawnmower lane length, m")
+    p.add_argument("--spacing", type=float, default=20.0, help="lawnmower lane spacing, m")
+    p.add_argument("--lanes", type=positive_int, default=4)
+    p.add_argument("--system-id", type=_int_at_least(1, "1..255"), default=1)
+    p.add_argument("--rate", type=float, default=10.0, help="default rate of each pose message, Hz")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until killed)")
+    p.set_defaults(func=cmd_sim_autopilot)
     return parser
 
 

@@ -64,6 +64,9 @@ def test_geodetic_tangent_plane():
     east = P.geodetic_to_enu(origin[0], origin[1] + 0.001, origin[2] + 10.0, origin)
     assert abs(north[0]) < 1e-3 and 111.0 < north[1] < 111.4  # one millidegree of latitude ≈ 111.2 m
     assert 75.0 < east[0] < 75.6 and abs(east[1]) < 0.01 and np.isclose(east[2], 10.0, atol=1e-3)
+    for enu in ([0.0, 0.0, 0.0], [120.0, -80.0, 55.0], [-3000.0, 2500.0, 300.0]):
+        back = P.geodetic_to_enu(*P.enu_to_geodetic(np.array(enu), origin), origin)
+        assert np.allclose(back, enu, atol=1e-3)
 
 
 def test_gimbal_frames():
