@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .bev_warp import BevGeometry, warp_features, warp_mask
+from .blob_size import blob_bytes
 
 SELECTION_MODES = ("dmpg", "full")
 
@@ -44,3 +45,26 @@ def aggregate(features: list[np.ndarray], masks: list[np.ndarray],
     count = np.sum([m.astype(np.float32) for m in masks], axis=0)  # [Y, X]
     total = np.sum([f.astype(np.float32) for f in features], axis=0)  # [C, Y, X]
     return (total / np.maximum(count, 1.0)[None]).astype(np.float32), count > 0
+
+
+def apply_budget(cells: np.ndarray, quality: np.ndarray, channels: int, budget: int | None,
+                 dtype: str = "fp16") -> np.ndarray:
+    """The cells to send under a byte budget: all of `cells` when their blob fits, else the
+    highest-`quality` ones (quality [Y, X] in the same grid) as long as the blob stays within it."""
+    if budget is None:
+        return cells
+    n, grid = int(cells.sum()), cells.size
+    if blob_bytes(n, channels, grid, dtype) <= budget:
+        return cells
+    lo, hi = 0, n  # largest k with blob_bytes(k) <= budget: sizes grow with k
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if blob_bytes(mid, channels, grid, dtype) <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    index = np.flatnonzero(cells)
+    keep = index[np.argsort(-quality.reshape(-1)[index], kind="stable")[:lo]]
+    out = np.zeros(grid, dtype=bool)
+    out[keep] = True
+    return out.reshape(cells.shape)

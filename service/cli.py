@@ -188,7 +188,8 @@ def cmd_sim_autopilot(args: argparse.Namespace) -> int:
 
     try:
         traj = sim.Trajectory(kind=args.trajectory, center=args.center, altitude=args.altitude, radius=args.radius,
-                              speed=args.speed, yaw_deg=args.yaw, length=args.length, spacing=args.spacing,
+                              speed=args.speed, yaw_deg=args.yaw, pitch_deg=args.pitch, roll_deg=args.roll,
+                              length=args.length, spacing=args.spacing,
                               lanes=args.lanes)
     except ValueError as e:
         raise CliError(str(e)) from None
@@ -196,6 +197,43 @@ def cmd_sim_autopilot(args: argparse.Namespace) -> int:
         return sim.run(args.connect, traj, args.origin, args.system_id, args.rate, args.duration)
     except OSError as e:
         raise CliError(f"cannot use {args.connect}: {e}") from None
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from mcop_edge.runtime.manifest import ModelError
+    from mcop_edge.service.app import Daemon, create_app
+    from mcop_edge.service.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config, models=args.models, uav_id=args.uav_id, host=args.host, port=args.port,
+                          mavlink=args.mavlink, origin=args.origin, peers=args.peer, deadline_ms=args.deadline_ms,
+                          frame_tolerance_ms=args.frame_tolerance_ms, swarm_key=args.swarm_key,
+                          value_dtype=args.value_dtype, byte_budget=args.byte_budget, threads=args.threads)
+        daemon = Daemon(cfg)
+        daemon.load()
+    except (ConfigError, ModelError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print(f"mcop-edge serve: UAV {cfg.uav_id} on http://{cfg.host}:{cfg.port} (model {cfg.models}, "
+          f"{len(cfg.peers)} peer(s), pose from {cfg.mavlink or 'requests'})", flush=True)
+    uvicorn.run(create_app(cfg, daemon), host=cfg.host, port=cfg.port, log_level=args.log_level)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from mcop_edge.service.demo import DemoError, run_demo
+
+    if args.json:
+        _check_writable_file(args.json)
+    try:
+        result = run_demo(args.data, args.models, args.out, args.uavs, args.frames, args.scene, args.port,
+                          args.mavlink_port)
+    except (DemoError, OSError, ValueError, KeyError) as e:
+        raise CliError(str(e)) from None
+    if args.json:
+        _write_text(args.json, json.dumps(result, indent=1) + "\n")
+    return 0
 
 
 def _stats(root: Path, json_path: str | None) -> int:
@@ -330,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--radius", type=float, default=30.0, help="orbit radius, m")
     p.add_argument("--speed", type=float, default=5.0, help="m/s")
     p.add_argument("--yaw", type=float, default=0.0, help="hover heading, degrees counter-clockwise from east")
+    p.add_argument("--pitch", type=float, default=0.0, help="hover pitch, degrees nose down")
+    p.add_argument("--roll", type=float, default=0.0, help="hover roll, degrees right wing down")
     p.add_argument("--length", type=float, default=80.0, help="lawnmower lane length, m")
     p.add_argument("--spacing", type=float, default=20.0, help="lawnmower lane spacing, m")
     p.add_argument("--lanes", type=positive_int, default=4)
@@ -337,6 +377,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=10.0, help="default rate of each pose message, Hz")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until killed)")
     p.set_defaults(func=cmd_sim_autopilot)
+
+    p = sub.add_parser("serve", help="the UAV daemon: onnxruntime, MAVLink pose, peer exchange, HTTP API",
+                       description="Serve /predict, /v1/frame and /v1/collab/request for one UAV. Every setting can "
+                                   "also come from --config FILE.toml or an MCOP_EDGE_<SETTING> environment "
+                                   "variable (flags win, then the environment, then the file).")
+    p.add_argument("--config", help="TOML file with any of the settings (and [[cameras]])")
+    p.add_argument("--models", help="exported model folder (default models/zoo/tiny)")
+    p.add_argument("--uav-id", type=_int_at_least(0, "0..65535"))
+    p.add_argument("--host", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=positive_int, help="default 8101")
+    p.add_argument("--mavlink", help="pymavlink URL of the autopilot, e.g. udpin:127.0.0.1:14551")
+    p.add_argument("--origin", type=_floats(3, "--origin"), help="geodetic world origin lat,lon,alt")
+    p.add_argument("--peer", action="append", help="a peer's base URL (repeat for several)")
+    p.add_argument("--deadline-ms", type=float, help="wait for peers at most this long (default 150)")
+    p.add_argument("--frame-tolerance-ms", type=float, help="answer peers from a frame this close (default 1000)")
+    p.add_argument("--swarm-key", help="shared secret: HMAC on collaboration messages")
+    p.add_argument("--value-dtype", choices=["fp16", "int8"], help="of the blobs sent (default fp16)")
+    p.add_argument("--byte-budget", type=positive_int, help="ask peers for blobs of at most this many bytes")
+    p.add_argument("--threads", type=_int_at_least(0, "non-negative"), help="onnxruntime intra-op threads")
+    p.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("demo", help="K daemons + K simulated autopilots on loopback playing a benchmark scene",
+                       description="Start one `serve` and one `sim-autopilot` process per UAV, play frames of a "
+                                   "benchmark scene through /v1/frame and /predict, print single vs collaborative "
+                                   "mIoU, bytes per transmission and latency, write OUT/demo.png, stop everything.")
+    p.add_argument("--data", default="data/tiny", help="benchmark folder (mcop-edge synth)")
+    p.add_argument("--models", default="models/zoo/tiny", help="exported model folder")
+    p.add_argument("--out", default="demo_out", help="folder for the picture, configs and daemon logs")
+    p.add_argument("--uavs", type=_int_at_least(2, "at least 2"), help="UAVs (default: all of the scene)")
+    p.add_argument("--frames", type=positive_int, default=3)
+    p.add_argument("--scene", help="default: the first validation scene")
+    p.add_argument("--port", type=positive_int, default=8101, help="first daemon's HTTP port")
+    p.add_argument("--mavlink-port", type=positive_int, default=14551, help="first daemon's MAVLink UDP port")
+    p.add_argument("--json", metavar="FILE")
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

@@ -45,6 +45,7 @@ class MavlinkConfig:
     rate_hz: float = 20.0  # requested rate of each pose message
     stale_s: float = 1.0
     link_timeout_s: float = 3.0
+    history_s: float = 30.0  # how far back a request's timestamp may look
     system_id: int = 245  # our own MAVLink identity
     component_id: int = ONBOARD_COMPUTER
 
@@ -55,7 +56,7 @@ class MavlinkPoseSource:
         from pymavlink import mavutil
 
         self.cfg = cfg
-        self.buffer = PoseBuffer()
+        self.buffer = PoseBuffer(horizon_s=cfg.history_s)
         self.gimbal: tuple[float, tuple[float, float, float, float], int] | None = None  # (t, q, flags)
         self._clock = BootClock()
         self._send_lock = threading.Lock()

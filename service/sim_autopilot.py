@@ -36,6 +36,8 @@ class Trajectory:
     radius: float = 30.0
     speed: float = 5.0
     yaw_deg: float = 0.0  # hover heading, ENU (counter-clockwise from east)
+    pitch_deg: float = 0.0  # hover attitude: nose down +
+    roll_deg: float = 0.0  # hover attitude: right wing down +
     length: float = 80.0
     spacing: float = 20.0
     lanes: int = 4
@@ -71,9 +73,10 @@ class Trajectory:
         return np.array([x, y + (s - self.length), self.altitude]), math.pi / 2
 
 
-def ned_attitude(yaw_enu: float) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) MAVLink angles of level flight with ENU heading `yaw_enu`."""
-    return 0.0, 0.0, (math.pi / 2 - yaw_enu) % (2 * math.pi)
+def ned_attitude(yaw_enu: float, pitch_down: float = 0.0, roll: float = 0.0) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) MAVLink angles (NED/FRD: pitch nose up +, yaw clockwise from north) of an
+    attitude in this project's convention (ENU yaw, pitch nose down +, roll right wing down +)."""
+    return roll, -pitch_down, (math.pi / 2 - yaw_enu) % (2 * math.pi)
 
 
 def run(connect: str, traj: Trajectory, origin: tuple[float, float, float], system_id: int = 1,
@@ -122,7 +125,9 @@ def run(connect: str, traj: Trajectory, origin: tuple[float, float, float], syst
 
 def _send(mav, msg: int, boot_ms: int, pos: np.ndarray, yaw: float, traj: Trajectory, t: float,
           origin: tuple[float, float, float]) -> None:
-    roll, pitch, yaw_ned = ned_attitude(yaw)
+    hover = traj.kind == "hover"
+    pitch_down, bank = (math.radians(traj.pitch_deg), math.radians(traj.roll_deg)) if hover else (0.0, 0.0)
+    roll, pitch, yaw_ned = ned_attitude(yaw, pitch_down, bank)
     dt = 0.05
     vel = (traj.state(t + dt)[0] - traj.state(t - dt)[0]) / (2 * dt) if t > dt else np.zeros(3)
     if msg == MSG_HEARTBEAT:
@@ -130,7 +135,7 @@ def _send(mav, msg: int, boot_ms: int, pos: np.ndarray, yaw: float, traj: Trajec
     elif msg == MSG_ATTITUDE:
         mav.attitude_send(boot_ms, roll, pitch, yaw_ned, 0.0, 0.0, 0.0)
     elif msg == MSG_ATTITUDE_QUATERNION:
-        R_ned_frd = ENU_FROM_NED.T @ G.rot_z(yaw) @ FLU_FROM_FRD.T
+        R_ned_frd = ENU_FROM_NED.T @ G.body_attitude(yaw, pitch_down, bank) @ FLU_FROM_FRD.T
         w, x, y, z = rotation_to_quaternion(R_ned_frd)
         mav.attitude_quaternion_send(boot_ms, w, x, y, z, 0.0, 0.0, 0.0)
     elif msg == MSG_LOCAL_POSITION_NED:

@@ -1,0 +1,86 @@
+"""Camera images on the UAV: decode what arrives (JPEG/PNG bytes) with OpenCV, refuse what is not
+an image or is absurdly large, and bring it to the model's size with the intrinsics updated to
+match: scale to cover, then centre-crop (pixel centres at integer coordinates, as everywhere).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+MAX_IMAGE_BYTES = 20 * 1024 * 1024
+MAX_IMAGE_PIXELS = 40_000_000  # ~ 8K × 5K
+
+
+class ImageError(ValueError):
+    """Bytes that are not a usable image."""
+
+
+def decode_image(data: bytes, max_bytes: int = MAX_IMAGE_BYTES, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """JPEG / PNG bytes → RGB uint8 [H, W, 3]."""
+    if not data:
+        raise ImageError("empty image")
+    if len(data) > max_bytes:
+        raise ImageError(f"image of {len(data):,} bytes exceeds the limit of {max_bytes:,}")
+    head = bytes(data[:8])
+    if not (head.startswith(b"\xff\xd8\xff") or head.startswith(b"\x89PNG\r\n\x1a\n")):
+        raise ImageError("not a JPEG or PNG image")
+    size = _declared_pixels(bytes(data))
+    if size is not None and size > max_pixels:
+        raise ImageError(f"image of {size:,} pixels exceeds the limit of {max_pixels:,}")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ImageError("the image data is corrupt or truncated")
+    if img.shape[0] * img.shape[1] > max_pixels:
+        raise ImageError(f"image of {img.shape[1]}×{img.shape[0]} pixels exceeds the limit of {max_pixels:,}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def fit_to_model(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Resize (to cover) and centre-crop `image` [H, W, 3] to `size` (W, H); returns the image and
+    the intrinsics K [3, 3] of the result."""
+    W, H = size
+    h, w = image.shape[:2]
+    s = max(W / w, H / h)
+    if not np.isclose(s, 1.0) or (w, h) != (W, H):
+        nw, nh = max(W, int(round(w * s))), max(H, int(round(h * s)))
+        sx, sy = nw / w, nh / h
+        interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+        image = cv2.resize(image, (nw, nh), interpolation=interp) if (nw, nh) != (w, h) else image
+        x0, y0 = (nw - W) // 2, (nh - H) // 2
+        image = image[y0:y0 + H, x0:x0 + W]
+        K = np.array(K, dtype=np.float64)
+        K = np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5 - x0],
+                      [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5 - y0], [0.0, 0.0, 1.0]])
+    return np.ascontiguousarray(image), np.asarray(K, dtype=np.float64)
+
+
+def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
+    """K of a camera whose image is resized from `from_size` to `to_size` (W, H), pixel centres at integers."""
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    K = np.asarray(K, dtype=np.float64)
+    return np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5],
+                     [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ImageError("could not encode PNG")
+    return buf.tobytes()
+
+
+def _declared_pixels(data: bytes) -> int | None:
+    """Width × height from a PNG IHDR or a JPEG SOF header, before decoding (decompression bombs)."""
+    if data.startswith(b"\x89PNG") and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big") * int.from_bytes(data[20:24], "big")
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[i + 5:i + 7], "big") * int.from_bytes(data[i + 7:i + 9], "big")
+        i += 2 + seg
+    return None
