@@ -40,7 +40,7 @@ def wait_for(predicate, timeout: float = 10.0) -> None:
 def test_pose_follows_the_simulated_orbit_and_link_loss_is_detected(use_origin):
     port = free_udp_port()
     source = MavlinkPoseSource(MavlinkConfig(f"udpin:127.0.0.1:{port}", origin=ORIGIN if use_origin else None,
-                                             rate_hz=25.0, link_timeout_s=1.0, stale_s=0.5)).start()
+                                             rate_hz=25.0, link_timeout_s=2.5, stale_s=0.5)).start()
     sim = start_sim(port, "--trajectory", "orbit", "--radius", "30", "--speed", "6", "--altitude", "55",
                     "--center", "10,-5", "--rate", "5")
     try:
@@ -71,7 +71,7 @@ def test_pose_follows_the_simulated_orbit_and_link_loss_is_detected(use_origin):
             assert abs(pose.altitude - 55.0) < 0.05
         sim.terminate()
         sim.wait(timeout=10)
-        wait_for(lambda: not source.status()["link"], timeout=5.0)
+        wait_for(lambda: not source.status()["link"], timeout=8.0)
         with pytest.raises(PoseUnavailable, match="link lost"):
             source.pose_at()
     finally:

@@ -105,12 +105,25 @@ def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
     assert listing(tmp_path) == []
 
 
+BLOCKED_IMPORTS = """
+import importlib, pkgutil, sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "onnx", "numba", "onnxslim") or name.startswith("mcop_edge.models"):
+            raise ImportError(f"blocked: {name}")
+sys.meta_path.insert(0, Block())
+import mcop_edge.runtime, mcop_edge.service
+mods = [m.name for pkg in (mcop_edge.runtime, mcop_edge.service)
+        for m in pkgutil.iter_modules(pkg.__path__, pkg.__name__ + ".")]
+for m in mods:
+    importlib.import_module(m)
+importlib.import_module("mcop_edge.service.cli").build_parser()
+print(len(mods), "modules")
+"""
+
+
 def test_drone_side_imports_neither_torch_nor_numba():
-    code = ("import sys; import mcop_edge.runtime.metrics, mcop_edge.runtime.geometry, mcop_edge.runtime.engine,"
-            "mcop_edge.runtime.pipeline, mcop_edge.runtime.manifest, mcop_edge.service.cli;"
-            "mcop_edge.service.cli.build_parser();"
-            "bad = [m for m in ('torch', 'onnx', 'numba', 'mcop_edge.models') if m in sys.modules];"
-            "print(bad); sys.exit(1 if bad else 0)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-c", BLOCKED_IMPORTS], capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": ""})
     assert r.returncode == 0, r.stdout + r.stderr
+    assert int(r.stdout.split()[0]) >= 15

@@ -1,0 +1,268 @@
+"""`mcop-edge serve` as real processes on loopback: two daemons exchanging blobs (the fused result
+equal to the same graphs, selection and codec in-process), a dead or silent peer, bad inputs, the
+swarm key, and the MAVLink-fed readiness."""
+
+import http.server
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mcop_edge.runtime import codec
+from mcop_edge.runtime.bev_warp import src_from_dst
+from mcop_edge.runtime.collab import aggregate, select
+from mcop_edge.runtime.engine import Engine, EngineOptions
+from mcop_edge.runtime.images import decode_image
+from mcop_edge.runtime.pipeline import encode_uav
+from mcop_edge.runtime.pose import Camera, ego_to_pixel
+from mcop_edge.service.app import parse_pose
+from mcop_edge.service.config import CameraConfig
+from mcop_edge.service.demo import ORIGIN, daemon_toml, get, post_form, uav_frame
+from mcop_edge.service.peers import HMAC_HEADER, REQUEST_TYPE, sign
+
+REPO = Path(__file__).resolve().parents[2]
+MODELS = str(REPO / "models" / "zoo" / "tiny")
+CLI = [sys.executable, "-m", "mcop_edge.service.cli"]
+
+
+def free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_daemon(tmp: Path, uav_id: int, port: int, cameras, peers=(), mavlink=None, key=None) -> subprocess.Popen:
+    cfg = tmp / f"uav{uav_id}-{port}.toml"
+    cfg.write_text(daemon_toml(uav_id, port, MODELS, list(peers), mavlink, cameras, swarm_key=key))
+    log = (tmp / f"uav{uav_id}-{port}.log").open("w")
+    p = subprocess.Popen(CLI + ["serve", "--config", str(cfg)], stdout=log, stderr=subprocess.STDOUT,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 60
+    while get(f"http://127.0.0.1:{port}/healthz")[0] != 200:
+        assert p.poll() is None, (tmp / f"uav{uav_id}-{port}.log").read_text()
+        assert time.time() < deadline, "daemon did not start"
+        time.sleep(0.1)
+    return p
+
+
+def stop(p: subprocess.Popen) -> None:
+    p.terminate()
+    try:
+        p.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+
+
+@pytest.fixture(scope="module")
+def swarm(val_bench, tmp_path_factory):
+    bench = Path(val_bench["out"])
+    tmp = tmp_path_factory.mktemp("daemons")
+    ufs = [uav_frame(bench, "scene_0008", 0, k) for k in range(2)]
+    ports = [free_port(), free_port()]
+    urls = [f"http://127.0.0.1:{p}" for p in ports]
+    procs = [start_daemon(tmp, k + 1, ports[k], ufs[k].cameras, [urls[1 - k]]) for k in range(2)]
+    yield {"urls": urls, "ufs": ufs, "procs": procs, "tmp": tmp}
+    for p in procs:
+        stop(p)
+
+
+def frame_fields(u, t_us: int, **extra) -> dict:
+    return {"timestamp_us": str(t_us), "pose": u.pose_json, **extra}
+
+
+def test_two_daemons_fuse_exactly_what_the_graphs_compute_in_process(swarm):
+    urls, ufs = swarm["urls"], swarm["ufs"]
+    t = int(time.time() * 1e6)
+    for url, u in zip(urls, ufs):
+        status, _, body = post_form(url + "/v1/frame", frame_fields(u, t), [("images", p) for p in u.images])
+        assert status == 200, body
+    status, headers, body = post_form(urls[0] + "/predict", frame_fields(u := ufs[0], t, format="npz"),
+                                      [("images", p) for p in u.images])
+    assert status == 200, body
+    summary = json.loads({k.lower(): v for k, v in headers.items()}["x-mcop-summary"])
+    assert [p["status"] for p in summary["peers"]] == ["ok"] and summary["bytes_received"] > 36
+    with np.load(io.BytesIO(body)) as z:
+        served, served_mask = z["labels"], z["received_mask"]
+
+    engine = Engine(MODELS, EngineOptions(intra_op_threads=1))
+    states = []
+    for u in ufs:  # the daemon's path, in this process
+        img = decode_image(u.images[0].read_bytes())
+        cam = CameraConfig(**{**u.cameras[0], "K": tuple(map(tuple, u.cameras[0]["K"]))})
+        pose = parse_pose(u.pose_json, ORIGIN, t)
+        e2p = ego_to_pixel(pose, [Camera(cam.intrinsics(), cam.camera().body_from_camera)])
+        states.append(encode_uav(engine, img[None], e2p, pose.world_from_ego(), pose.altitude))
+    ego, peer = states
+    man = engine.manifest
+    feats, cells = select(peer.bev_feat, peer.support, ego.request, man.bev,
+                          src_from_dst(ego.world_from_ego, peer.world_from_ego))
+    blob = codec.decode_blob(codec.encode_blob(feats, cells, 2, 1, t))  # what travels: fp16
+    received, mask = aggregate([blob.dense()], [blob.cells], feats.shape)
+    expected = engine.fuse(ego.occ_feat, received, mask)["labels"]
+    assert np.array_equal(served_mask, mask)
+    assert np.array_equal(served, expected)
+    assert summary["peers"][0]["bytes"] == len(codec.encode_blob(feats, cells, 2, 1, t))
+
+
+def test_bad_inputs_get_4xx_json_and_the_daemon_keeps_serving(swarm, tmp_path):
+    url, u = swarm["urls"][0], swarm["ufs"][0]
+    t = int(time.time() * 1e6)
+    cases = [
+        (frame_fields(u, t), [("images", b"definitely not an image")], 400, "bad image"),
+        (frame_fields(u, t), [("images", u.images[0]), ("images", u.images[0])], 400, "wrong camera count"),
+        (frame_fields(u, t), [("images", b"\xff\xd8\xff" + b"\0" * (50 * 1024 * 1024))], 413, ""),
+        ({"timestamp_us": "soon", "pose": u.pose_json}, [("images", u.images[0])], 400, "bad timestamp_us"),
+        ({"pose": '{"position": [0, 0]}'}, [("images", u.images[0])], 400, "bad pose"),
+        ({"pose": u.pose_json, "format": "xml"}, [("images", u.images[0])], 400, "bad format"),
+        ({}, [("images", u.images[0])], 503, "no pose"),
+        ({"pose": u.pose_json}, [], 400, "no images"),
+    ]
+    for fields, files, code, error in cases:
+        status, _, body = post_form(url + "/predict", fields, files)
+        assert status == code, (error, status, body[:200])
+        assert "error" in json.loads(body) and error in json.loads(body)["error"]
+    fingerprint = json.loads(get(url + "/v1/info")[1])["model"]["fingerprint"]
+    good = codec.encode_request(9, t, (0.0, 0.0, 50.0), 0.0, fingerprint, np.ones((32, 32), bool))
+    absurd = bytearray(good[:-4])
+    absurd[64:68] = (65535).to_bytes(2, "little") * 2
+    absurd = bytes(absurd) + zlib.crc32(bytes(absurd)).to_bytes(4, "little")
+    collab = [(good[:100], 400, "bad request message"),  # truncated
+              (good[:-1] + bytes([good[-1] ^ 1]), 400, "bad request message"),  # wrong CRC
+              (absurd, 400, "bad request message"),  # absurd grid in the header
+              (codec.encode_request(9, t, (0.0, 0.0, 50.0), 0.0, "00" * 32, np.ones((32, 32), bool)), 409,
+               "wrong fingerprint")]
+    for body, code, error in collab:
+        req = urllib.request.Request(url + "/v1/collab/request", data=body, headers={"Content-Type": REQUEST_TYPE})
+        try:
+            urllib.request.urlopen(req, timeout=10)
+            raise AssertionError("accepted")
+        except urllib.error.HTTPError as e:
+            assert e.code == code and json.loads(e.read())["error"] == error
+    req = urllib.request.Request(url + "/v1/collab/request", data=good, headers={"Content-Type": "text/plain"})
+    with pytest.raises(urllib.error.HTTPError, match="415"):
+        urllib.request.urlopen(req, timeout=10)
+    assert get(url + "/healthz")[0] == 200 and swarm["procs"][0].poll() is None
+    metrics = get(url + "/metrics")[1].decode()
+    assert 'mcop_requests_total{endpoint="/predict",status="400"}' in metrics
+
+
+def test_a_peer_killed_mid_run(swarm):
+    stop(swarm["procs"][1])
+    u = swarm["ufs"][0]
+    status, _, body = post_form(swarm["urls"][0] + "/predict", frame_fields(u, int(time.time() * 1e6)),
+                                [("images", p) for p in u.images])
+    assert status == 200 and json.loads(body)["peers"][0]["status"] == "error"
+
+
+class _Peer(http.server.BaseHTTPRequestHandler):
+    """A misbehaving peer: answers every request with a damaged blob, or never answers."""
+
+    mode = "garbage"
+
+    def do_POST(self):
+        self.rfile.read(int(self.headers["Content-Length"]))
+        if self.mode == "silent":
+            time.sleep(3.0)
+        self.send_response(200)
+        self.send_header("Content-Type", "application/x-mcop-bev")
+        self.end_headers()
+        self.wfile.write(b"MBEV" + b"\x01" * 60)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.mark.parametrize("mode", ["garbage", "silent", "dead"])
+def test_a_bad_silent_or_dead_peer_does_not_stop_the_ego(val_bench, tmp_path, mode):
+    u = uav_frame(Path(val_bench["out"]), "scene_0008", 0, 0)
+    peer_port = free_port()
+    server = None
+    if mode != "dead":
+        handler = type("Peer", (_Peer,), {"mode": mode})
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", peer_port), handler)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+    port = free_port()
+    p = start_daemon(tmp_path, 1, port, u.cameras, [f"http://127.0.0.1:{peer_port}"])
+    try:
+        t0 = time.perf_counter()
+        status, _, body = post_form(f"http://127.0.0.1:{port}/predict", frame_fields(u, int(time.time() * 1e6)),
+                                    [("images", u.images[0])])
+        wall = time.perf_counter() - t0
+        assert status == 200, body
+        answer = json.loads(body)
+        peers = answer["peers"]
+        assert peers[0]["status"] == {"garbage": "error", "silent": "timeout", "dead": "error"}[mode], peers
+        if mode == "silent":  # waited for the 150 ms deadline, not for the peer's 3 s
+            assert 150.0 <= peers[0]["ms"] < 600.0 and answer["latency_ms"]["peers"] < 600.0
+            assert wall < 2.9
+    finally:
+        stop(p)
+        if server:
+            server.shutdown()
+
+
+def test_swarm_key_is_required_for_collaboration(val_bench, tmp_path):
+    u = uav_frame(Path(val_bench["out"]), "scene_0008", 0, 0)
+    port = free_port()
+    p = start_daemon(tmp_path, 1, port, u.cameras, key="s3cret")
+    url = f"http://127.0.0.1:{port}"
+    try:
+        fingerprint = json.loads(get(url + "/v1/info")[1])["model"]["fingerprint"]
+        body = codec.encode_request(2, 0, (0.0, 0.0, 50.0), 0.0, fingerprint, np.ones((32, 32), bool))
+        for headers, code in (({}, 401), (sign("wrong", body), 401), (sign("s3cret", body), 204)):
+            req = urllib.request.Request(url + "/v1/collab/request", data=body,
+                                         headers={"Content-Type": REQUEST_TYPE, **headers})
+            try:
+                with urllib.request.urlopen(req, timeout=10) as r:
+                    assert r.status == code
+            except urllib.error.HTTPError as e:
+                assert e.code == code and json.loads(e.read())["error"] == "bad swarm key"
+        assert HMAC_HEADER == "X-MCOP-HMAC"
+    finally:
+        stop(p)
+
+
+def test_readiness_follows_the_mavlink_pose(val_bench, tmp_path):
+    u = uav_frame(Path(val_bench["out"]), "scene_0008", 0, 0)
+    port, mav = free_port(), free_port(socket.SOCK_DGRAM)
+    url = f"http://127.0.0.1:{port}"
+    p = start_daemon(tmp_path, 1, port, u.cameras, mavlink=f"udpin:127.0.0.1:{mav}")
+    sim = None
+    try:
+        status, body = get(url + "/readyz")
+        assert status == 503 and "link lost" in json.loads(body)["reason"]  # no HEARTBEAT yet
+        x, y, z = u.position
+        sim = subprocess.Popen(CLI + ["sim-autopilot", "--connect", f"udpout:127.0.0.1:{mav}", "--trajectory", "hover",
+                                      f"--center={x},{y}", f"--altitude={z}", f"--yaw={np.degrees(u.yaw)}"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 20
+        while get(url + "/readyz")[0] != 200:
+            assert time.time() < deadline, get(url + "/readyz")
+            time.sleep(0.1)
+        status, _, body = post_form(url + "/predict", {}, [("images", u.images[0])])  # pose from MAVLink
+        assert status == 200, body
+        info = json.loads(get(url + "/v1/info")[1])
+        assert info["pose_source"]["link"] and info["pose_source"]["messages"]["ATTITUDE"] > 0
+        stop(sim)
+        deadline = time.time() + 10
+        while get(url + "/readyz")[0] != 503:
+            assert time.time() < deadline
+            time.sleep(0.1)
+        status, _, body = post_form(url + "/predict", {}, [("images", u.images[0])])
+        assert status == 503 and json.loads(body)["error"] == "no pose"
+        status, _, body = post_form(url + "/predict", {"pose": u.pose_json}, [("images", u.images[0])])
+        assert status == 200  # a pose in the request always works
+    finally:
+        if sim:
+            sim.kill()
+        stop(p)
