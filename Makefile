@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow test-all lint clean
+.PHONY: demo eval test test-slow test-all lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -13,10 +13,15 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[train,dev]"
 	touch $(STAMP)
 
-# The main job, until the collaborative daemon demo lands: the default tiny benchmark plus a contact
-# sheet, then the bundled model alone and with its peers on the first validation frames.
+# The main job: the default tiny benchmark (plus a contact sheet), then the swarm on loopback: four
+# `mcop-edge serve` daemons on the bundled model and four simulated autopilots, playing three frames
+# of a validation scene (table on stdout, picture in demo_out/demo.png).
 demo: $(STAMP)
 	$(BIN)/mcop-edge synth --out data/tiny --preset tiny --overwrite --preview --json data/tiny-synth.json
+	$(BIN)/mcop-edge demo --data data/tiny --models models/zoo/tiny --out demo_out --json demo_out/demo.json
+
+# The PyTorch evaluation of the bundled checkpoint on the first validation frames (after `make demo`).
+eval: $(STAMP)
 	$(BIN)/mcop-edge eval --data data/tiny --checkpoint models/zoo/tiny/model.pt --max-frames 10 \
 		--json data/tiny-eval.json
 

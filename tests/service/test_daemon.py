@@ -266,3 +266,20 @@ def test_readiness_follows_the_mavlink_pose(val_bench, tmp_path):
         if sim:
             sim.kill()
         stop(p)
+
+
+def test_demo_command_runs_a_swarm_and_cleans_up(val_bench, tmp_path):
+    out = tmp_path / "demo"
+    port, mav = free_port(), free_port(socket.SOCK_DGRAM)
+    r = subprocess.run(CLI + ["demo", "--data", val_bench["out"], "--models", MODELS, "--out", str(out), "--uavs", "2",
+                              "--frames", "1", "--port", str(port), "--mavlink-port", str(mav), "--json",
+                              str(tmp_path / "demo.json")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads((tmp_path / "demo.json").read_text())
+    assert result["uavs"] == 2 and result["bytes_per_transmission"]["count"] == 2
+    assert 0 < result["miou_collaborative_in_mask_swarm"] <= 100
+    assert "with peers, inside mask_swarm" in r.stdout and "stopped 4 processes" in r.stdout
+    assert (out / "demo.png").stat().st_size > 10_000
+    assert get(f"http://127.0.0.1:{port}/healthz")[0] == 0  # the daemons are gone
+    bad = subprocess.run(CLI + ["demo", "--data", str(tmp_path / "nowhere")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not a benchmark" in bad.stderr
