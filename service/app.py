@@ -36,6 +36,7 @@ from mcop_edge.runtime.pose import (
     VehiclePose,
     enu_flu_from_ned_frd,
     geodetic_to_enu,
+    gimbal_body_from_camera,
     ned_euler_to_rotation,
     quaternion_to_rotation,
 )
@@ -127,10 +128,20 @@ class Daemon:
             Ks.append(K)
         return np.stack(images), Ks
 
+    def mount(self, cc, pose: VehiclePose) -> np.ndarray:
+        """Body-from-camera [4, 4]: fixed, or from the gimbal's last GIMBAL_DEVICE_ATTITUDE_STATUS."""
+        if not cc.gimbal:
+            return cc.camera().body_from_camera
+        gimbal = self.pose_source.gimbal if self.pose_source is not None else None
+        if gimbal is None:
+            raise ApiError(503, "no gimbal attitude", f"camera {cc.name!r} is on a gimbal that has not reported")
+        _, q, flags = gimbal
+        return gimbal_body_from_camera(q, flags, pose, cc.offset)
+
     def encode(self, uploads: list[bytes], pose_json: str | None, time_us: int) -> tuple[Frame, dict]:
         images, Ks = self.decode(uploads)
         pose = self.pose_for(pose_json, time_us)
-        e2p = pose_ego_to_pixel(pose, [Camera(K, cc.camera().body_from_camera) for K, cc in zip(Ks, self.cfg.cameras)])
+        e2p = pose_ego_to_pixel(pose, [Camera(K, self.mount(cc, pose)) for K, cc in zip(Ks, self.cfg.cameras)])
         t0 = time.perf_counter()
         state = encode_uav(self.engine, images, e2p, pose.world_from_ego(), pose.altitude)
         ms = {"encode_and_mask": (time.perf_counter() - t0) * 1e3}

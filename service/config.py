@@ -9,7 +9,7 @@ environment variables (`MCOP_EDGE_<FIELD>`), then command-line flags (each later
     peers = ["http://127.0.0.1:8102"]
     [[cameras]]
     name = "front"
-    hfov_deg = 80.0
+    hfov_deg = 80.0                  # or K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] at width × height
     width = 256
     height = 128
     pitch_down_deg = 45.0
@@ -55,6 +55,7 @@ class CameraConfig:
     yaw_deg: float = 0.0
     pitch_down_deg: float = 45.0
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gimbal: bool = False  # on the gimbal that reports GIMBAL_DEVICE_ATTITUDE_STATUS (then yaw/pitch are unused)
 
     def intrinsics(self) -> np.ndarray:
         if self.K is not None:
