@@ -113,13 +113,8 @@ def decode_blob(data: bytes, max_cells: int = MAX_GRID_CELLS, expect: tuple[int,
     """MBEV bytes → Blob. `expect` (C, Y, X) rejects a blob for another grid; `max_cells` bounds
     Y·X before anything is allocated."""
     data = bytes(data)
-    if len(data) < HEADER_BYTES + CRC_BYTES:
-        raise CodecError(f"blob of {len(data)} bytes is shorter than its header and CRC ({HEADER_BYTES + CRC_BYTES})")
-    magic, version, dcode, encoding, res0, sender, receiver, time_us, Y, X, C, res1, n = _BLOB_HEADER.unpack_from(data)
-    if magic != BLOB_MAGIC:
-        raise CodecError(f"not an MBEV blob (magic {magic!r})")
-    if version != VERSION:
-        raise CodecError(f"MBEV version {version}; this decoder reads version {VERSION}")
+    _, _, dcode, encoding, res0, sender, receiver, time_us, Y, X, C, res1, n = _open(data, _BLOB_HEADER, BLOB_MAGIC,
+                                                                                      "blob")
     dtype = {v: k for k, v in DTYPE_CODES.items()}.get(dcode)
     if dtype is None or encoding not in (BITMAP, INDICES) or res0 or res1:
         raise CodecError(f"bad header fields: dtype {dcode}, cell encoding {encoding}, reserved {res0}/{res1}")
@@ -132,11 +127,7 @@ def decode_blob(data: bytes, max_cells: int = MAX_GRID_CELLS, expect: tuple[int,
         raise CodecError(f"cell count {n} exceeds the grid's {Y * X} cells")
     cell_len = (Y * X + 7) // 8 if encoding == BITMAP else 4 * n
     want = HEADER_BYTES + (4 * C if dtype == "int8" else 0) + cell_len + n * C * VALUE_BYTES[dtype] + CRC_BYTES
-    if len(data) != want:
-        raise CodecError(f"blob is {len(data)} bytes; its header describes {want}")
-    (crc,) = struct.unpack_from("<I", data, len(data) - CRC_BYTES)
-    if zlib.crc32(data[:-CRC_BYTES]) != crc:
-        raise CodecError("CRC32 mismatch: the blob is corrupted")
+    _check_length_and_crc(data, want, "blob")
     off = HEADER_BYTES
     scale = None
     if dtype == "int8":
@@ -145,10 +136,7 @@ def decode_blob(data: bytes, max_cells: int = MAX_GRID_CELLS, expect: tuple[int,
         if not np.all(np.isfinite(scale)) or np.any(scale < 0):
             raise CodecError("int8 scales must be finite and non-negative")
     if encoding == BITMAP:
-        bits = np.unpackbits(np.frombuffer(data, np.uint8, cell_len, off), bitorder="little")
-        if bits[Y * X:].any():
-            raise CodecError("bitmap has bits set beyond the grid")
-        cells = bits[: Y * X].astype(bool)
+        cells = _bitmap(data, off, Y * X, "bitmap")
         if int(cells.sum()) != n:
             raise CodecError(f"bitmap has {int(cells.sum())} cells set; the header says {n}")
     else:
@@ -191,30 +179,45 @@ def encode_request(ego: int, time_us: int, position: tuple[float, float, float],
 def decode_request(data: bytes, max_cells: int = MAX_GRID_CELLS) -> Request:
     data = bytes(data)
     size = _REQUEST_HEADER.size
-    if len(data) < size + CRC_BYTES:
-        raise CodecError(f"request of {len(data)} bytes is shorter than its header and CRC ({size + CRC_BYTES})")
-    magic, version, flags, ego, time_us, x, y, z, yaw, fp, Y, X, budget = _REQUEST_HEADER.unpack_from(data)
-    if magic != REQUEST_MAGIC:
-        raise CodecError(f"not an MREQ request (magic {magic!r})")
-    if version != VERSION:
-        raise CodecError(f"MREQ version {version}; this decoder reads version {VERSION}")
+    _, _, flags, ego, time_us, x, y, z, yaw, fp, Y, X, budget = _open(data, _REQUEST_HEADER, REQUEST_MAGIC, "request")
     if flags & ~1 or (flags & 1) != (budget > 0):
         raise CodecError(f"bad flags {flags:#x} for byte budget {budget}")
     if Y < 1 or X < 1 or Y * X > max_cells:
         raise CodecError(f"grid {Y}×{X} is out of bounds (≤ {max_cells} cells)")
-    want = size + (Y * X + 7) // 8 + CRC_BYTES
-    if len(data) != want:
-        raise CodecError(f"request is {len(data)} bytes; its header describes {want}")
-    (crc,) = struct.unpack_from("<I", data, len(data) - CRC_BYTES)
-    if zlib.crc32(data[:-CRC_BYTES]) != crc:
-        raise CodecError("CRC32 mismatch: the request is corrupted")
+    _check_length_and_crc(data, size + (Y * X + 7) // 8 + CRC_BYTES, "request")
     if not all(math.isfinite(v) for v in (x, y, z, yaw)):
         raise CodecError("pose contains NaN or infinity")
-    bits = np.unpackbits(np.frombuffer(data, np.uint8, (Y * X + 7) // 8, size), bitorder="little")
-    if bits[Y * X:].any():
-        raise CodecError("request bitmap has bits set beyond the grid")
-    return Request(ego, time_us, (x, y, z), yaw, fp, bits[: Y * X].astype(bool).reshape(Y, X),
-                   budget if flags & 1 else None)
+    request = _bitmap(data, size, Y * X, "request bitmap").reshape(Y, X)
+    return Request(ego, time_us, (x, y, z), yaw, fp, request, budget if flags & 1 else None)
+
+
+def _open(data: bytes, header: struct.Struct, magic: bytes, kind: str) -> tuple:
+    """The header fields of a message, after checking its length, magic and version."""
+    if len(data) < header.size + CRC_BYTES:
+        raise CodecError(f"{kind} of {len(data)} bytes is shorter than its header and CRC ({header.size + CRC_BYTES})")
+    fields = header.unpack_from(data)
+    name = magic.decode()
+    if fields[0] != magic:
+        raise CodecError(f"not an {name} {kind} (magic {fields[0]!r})")
+    if fields[1] != VERSION:
+        raise CodecError(f"{name} version {fields[1]}; this decoder reads version {VERSION}")
+    return fields
+
+
+def _check_length_and_crc(data: bytes, want: int, kind: str) -> None:
+    if len(data) != want:
+        raise CodecError(f"{kind} is {len(data)} bytes; its header describes {want}")
+    (crc,) = struct.unpack_from("<I", data, len(data) - CRC_BYTES)
+    if zlib.crc32(data[:-CRC_BYTES]) != crc:
+        raise CodecError(f"CRC32 mismatch: the {kind} is corrupted")
+
+
+def _bitmap(data: bytes, offset: int, cells: int, kind: str) -> np.ndarray:
+    """bool [cells] of a little-endian bitmap at `offset`; bits past the grid must be clear."""
+    bits = np.unpackbits(np.frombuffer(data, np.uint8, (cells + 7) // 8, offset), bitorder="little")
+    if bits[cells:].any():
+        raise CodecError(f"{kind} has bits set beyond the grid")
+    return bits[:cells].astype(bool)
 
 
 def _check_ids(*ids: int) -> None:
