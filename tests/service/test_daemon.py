@@ -283,3 +283,13 @@ def test_demo_command_runs_a_swarm_and_cleans_up(val_bench, tmp_path):
     assert get(f"http://127.0.0.1:{port}/healthz")[0] == 0  # the daemons are gone
     bad = subprocess.run(CLI + ["demo", "--data", str(tmp_path / "nowhere")], capture_output=True, text=True)
     assert bad.returncode == 2 and "not a benchmark" in bad.stderr
+
+
+def test_serve_refuses_a_bad_model_folder_or_config_before_starting(tmp_path):
+    r = subprocess.run(CLI + ["serve", "--models", str(tmp_path), "--port", str(free_port())], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "manifest.json not found" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "bad.toml").write_text("port = 'eighty'\n")
+    r = subprocess.run(CLI + ["serve", "--config", str(tmp_path / "bad.toml")], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
