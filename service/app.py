@@ -287,7 +287,8 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
     async def form_parts(request: Request) -> tuple[list[bytes], dict[str, str]]:
         limit = int(cfg.max_upload_mb * 1e6)
         length = request.headers.get("content-length")
-        if length and length.isdigit() and int(length) > limit * 8 + MAX_REQUEST_BYTES:
+        cameras = daemon.engine.manifest.num_cameras if daemon.engine else 1
+        if length and length.isdigit() and int(length) > limit * cameras + MAX_REQUEST_BYTES:
             raise ApiError(413, "upload too large", f"{int(length):,} bytes; the limit is {cfg.max_upload_mb} MB "
                                                     "per image")
         if not request.headers.get("content-type", "").startswith("multipart/form-data"):
@@ -301,7 +302,7 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
             if key == "images":
                 if isinstance(value, str):
                     raise ApiError(400, "bad image", "`images` must be files")
-                data = await value.read()
+                data = await value.read(limit + 1)  # never more than the limit in memory
                 if len(data) > limit:
                     raise ApiError(413, "upload too large", f"an image of {len(data):,} bytes; limit {limit:,}")
                 images.append(data)
