@@ -287,8 +287,9 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
     async def form_parts(request: Request) -> tuple[list[bytes], dict[str, str]]:
         limit = int(cfg.max_upload_mb * 1e6)
         length = request.headers.get("content-length")
-        cameras = daemon.engine.manifest.num_cameras if daemon.engine else 1
-        if length and length.isdigit() and int(length) > limit * cameras + MAX_REQUEST_BYTES:
+        # an absurd body is refused before reading it (the client may see the connection close);
+        # a merely oversized image is read up to the limit and answered with a proper 413 below
+        if length and length.isdigit() and int(length) > 8 * limit + MAX_REQUEST_BYTES:
             raise ApiError(413, "upload too large", f"{int(length):,} bytes; the limit is {cfg.max_upload_mb} MB "
                                                     "per image")
         if not request.headers.get("content-type", "").startswith("multipart/form-data"):
