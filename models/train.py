@@ -34,6 +34,7 @@ class TrainConfig:
     preset: str = "tiny"
     collab: bool = True  # train with peers (supervised in mask_swarm) or alone (mask_camera)
     compress: str = "aar"
+    aar_straight_through: bool = False
     threshold: float = 0.8  # DMPG ξ
     epochs: int = 6
     lr: float | None = None  # default: the preset's (tiny 1e-3, paper 2e-4)
@@ -92,7 +93,8 @@ class SwarmTorchDataset(Dataset):
 
 
 def build_model(cfg: TrainConfig) -> MCOP:
-    net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold))
+    net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold),
+                         aar_straight_through=cfg.aar_straight_through)
     return MCOP(net)
 
 

@@ -123,6 +123,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from mcop_edge.models.data.reader import DatasetError
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
+                         aar_straight_through=args.aar_straight_through,
                          threshold=args.threshold, epochs=args.epochs, lr=args.lr, batch_frames=args.batch_frames,
                          seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
     if (Path(args.out) / "last.pt").exists() and not args.resume:
@@ -326,6 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
     p.add_argument("--collab", type=_on_off, default=True, help="on (default): train with peers; off: alone")
     p.add_argument("--compress", default="aar", choices=["aar", "avg", "conv", "none"])
+    p.add_argument("--aar-straight-through", action="store_true",
+                   help="let the task loss reach AAR's occupancy logits through the valid mask (training only)")
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")

@@ -5,6 +5,10 @@ map A is the mean altitude index (1..Z) of the valid voxels of each pillar divid
 voxel is valid); F_bev = Ψ( (1/Z) Σ_z M_z ⊙ F_occ ‖ A ) with Ψ a 3×3 conv. Ablation modes of the
 paper's Table (compression without DMPG): `avg` (plain z-average, no mask, no A), `conv` (a 3-D
 conv collapsing z), `none` (transmit F_occ itself, z folded into channels).
+
+The threshold has no gradient, so the occupancy logit learns from its BCE loss alone. With
+`straight_through` the training backward treats M_z as its probability, so the segmentation loss
+also shapes which voxels count; the forward (and so inference and the export) is unchanged.
 """
 
 from __future__ import annotations
@@ -17,13 +21,14 @@ COMPRESS_MODES = ("aar", "avg", "conv", "none")
 
 class AAR(nn.Module):
     def __init__(self, embed_dims: int, z_cells: int, bev_channels: int = 8, mode: str = "aar",
-                 threshold: float = 0.5) -> None:
+                 threshold: float = 0.5, straight_through: bool = False) -> None:
         super().__init__()
         if mode not in COMPRESS_MODES:
             raise ValueError(f"unknown compress mode {mode!r}; choose one of {COMPRESS_MODES}")
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"AAR threshold must be in (0, 1), got {threshold}")
         self.mode, self.threshold, self.z_cells = mode, threshold, z_cells
+        self.straight_through = straight_through
         self.occupancy = nn.Conv3d(embed_dims, 1, 1)  # auxiliary occupancy logit per voxel
         if mode == "none":
             self.out_channels = embed_dims * z_cells
@@ -44,7 +49,10 @@ class AAR(nn.Module):
             return self.psi(occ.mean(2)), logits
         if self.mode == "conv":
             return self.psi(self.collapse(occ)[:, :, 0]), logits
-        valid = (logits.sigmoid() > self.threshold).to(occ.dtype)  # M_z [B, Z, Y, X]
+        prob = logits.sigmoid()
+        valid = (prob > self.threshold).to(occ.dtype)  # M_z [B, Z, Y, X]
+        if self.straight_through and self.training:  # same forward; the task loss also reaches the logits
+            valid = valid + (prob - prob.detach())
         reduced = (occ * valid[:, None]).mean(2)  # (1/Z) Σ_z M_z ⊙ F_occ: [B, C, Y, X]
         altitude = altitude_map(valid)  # [B, Y, X]
         return self.psi(torch.cat([reduced, altitude[:, None]], 1)), logits

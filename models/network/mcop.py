@@ -28,7 +28,8 @@ class MCOP(nn.Module):
         self.safe = SAFE(SAFEConfig(query_grid=q, embed_dims=cfg.embed_dims, num_heads=cfg.num_heads,
                                     num_levels=cfg.num_levels, anchors=cfg.anchors, image_points=cfg.image_points,
                                     voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims))
-        self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold)
+        self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,
+                       cfg.aar_straight_through)
         self.bev_geometry = BevGeometry(shape=(q.shape[1], q.shape[0]), cell=(q.voxel_size[1], q.voxel_size[0]))
         self.dmpg = DMPG(self.aar.out_channels, self.bev_geometry, cfg.dmpg)
         scale = (cfg.query_downsample[2], cfg.query_downsample[1], cfg.query_downsample[0])  # (z, y, x)

@@ -45,3 +45,21 @@ def test_modes_shapes(mode, channels):
 def test_bad_configs(kwargs, message):
     with pytest.raises(ValueError, match=message):
         AAR(embed_dims=8, z_cells=2, **kwargs)
+
+
+def test_straight_through_keeps_the_forward_and_lets_the_task_loss_reach_the_occupancy_logits():
+    torch.manual_seed(0)
+    occ = torch.randn(1, 4, 3, 5, 5)
+    plain = AAR(4, 3, 2, "aar")
+    st = AAR(4, 3, 2, "aar", straight_through=True)
+    st.load_state_dict(plain.state_dict())
+    for m in (plain, st):
+        m.train()
+        m.zero_grad()
+        bev, _ = m(occ)
+        bev.square().sum().backward()  # a loss on the transmitted features only
+    assert torch.equal(plain(occ)[0], st(occ)[0])
+    assert plain.occupancy.weight.grad is None  # the hard threshold blocks it
+    assert st.occupancy.weight.grad.abs().sum() > 0
+    st.eval()
+    assert torch.equal(st(occ)[0], plain.eval()(occ)[0])
