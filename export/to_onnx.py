@@ -57,8 +57,12 @@ class ExportConfig:
 
 
 def model_fingerprint(model: MCOP) -> str:
-    """sha256 of the configuration and every weight: two UAVs may exchange BEV features only if equal."""
-    h = hashlib.sha256(json.dumps(config_to_dict(model.cfg), sort_keys=True, default=list).encode())
+    """sha256 of the configuration and every weight: two UAVs may exchange BEV features only if equal.
+    Training-only settings (field metadata `training_only`) do not change what the model computes
+    and are left out."""
+    training_only = {f.name for f in dataclasses.fields(model.cfg) if f.metadata.get("training_only")}
+    cfg = {k: v for k, v in config_to_dict(model.cfg).items() if k not in training_only}
+    h = hashlib.sha256(json.dumps(cfg, sort_keys=True, default=list).encode())
     for k, v in sorted(model.state_dict().items()):
         h.update(k.encode())
         h.update(v.detach().cpu().contiguous().numpy().tobytes())

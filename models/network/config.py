@@ -31,7 +31,9 @@ class MCOPConfig:
     compress: str = "aar"  # aar | avg | conv | none
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)
     aar_threshold: float = 0.5  # θ on the auxiliary occupancy probability
-    aar_straight_through: bool = False  # training: gradient of the task loss through M_z (docs/MODEL.md)
+    # training only (the forward is the same either way, so it is not part of the model fingerprint):
+    # gradient of the task loss through M_z (docs/MODEL.md)
+    aar_straight_through: bool = field(default=False, metadata={"training_only": True})
     dmpg: DMPGConfig = field(default_factory=DMPGConfig)
     lift_channels: int = 16
     fuse_channels: int = 32
