@@ -100,7 +100,9 @@ def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
     while time.time() < deadline and not list(partial[0].rglob("*.jpg")):
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    # generous: a cold numba cache compiles the label kernels after the first image, and a compile
+    # cannot be interrupted (minutes on a busy 2-core machine)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130 and "interrupted" in err
     assert listing(tmp_path) == []
 
