@@ -177,7 +177,7 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
     finally:
         for p in procs:
             if p.poll() is None:
-                p.send_signal(signal.SIGINT)
+                p.send_signal(signal.SIGTERM)  # uvicorn and sim-autopilot both stop cleanly on it
         for p in procs:
             try:
                 p.wait(timeout=10)

@@ -90,8 +90,10 @@ def test_synth_then_overwrite_then_view(tmp_path):
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
     out = tmp_path / "bench"
+    # a shell's background job inherits SIGINT ignored; give the child the default a terminal would
     proc = subprocess.Popen([*CLI, "synth", "--out", str(out), "--scenes", "20", "--workers", workers, "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.default_int_handler))
     deadline = time.time() + 120
     while time.time() < deadline and not any("partial" in p.name for p in tmp_path.iterdir()):
         time.sleep(0.1)
