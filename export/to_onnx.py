@@ -104,7 +104,7 @@ def export(cfg: ExportConfig, log=print) -> dict:
 
             reduced = precision.convert(tmp, cfg, meta, io, log)
             structure = {name: verify.check_graph(tmp / f"{name}.onnx") for name in GRAPH_NAMES}
-        manifest = _manifest(meta, io, tmp, cfg.precision)
+            manifest = _manifest(meta, io, tmp, cfg.precision)  # new files: new metadata, sizes and sha256
         manifest["parity"] = {**parity, "rel_tol": verify.REL_TOL, "label_agreement_min": verify.LABEL_AGREEMENT,
                               "graphs": "fp32" if cfg.precision != "fp32" else "these"}
         if reduced:
@@ -117,7 +117,8 @@ def export(cfg: ExportConfig, log=print) -> dict:
                               "onnxruntime": onnxruntime.__version__}
         parse_manifest(manifest)  # what the runtime will read must parse
         (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1) + "\n")
-        Engine(tmp, EngineOptions(warmup=False))  # loads, sha256 and I/O match the manifest
+        if reduced:  # the fp32 graphs were already loaded and checked by the parity engine
+            Engine(tmp, EngineOptions(warmup=False))  # loads, sha256 and I/O match the manifest
         for name in GRAPH_NAMES:
             (tmp / f"{name}.onnx").replace(out / f"{name}.onnx")
         (tmp / MANIFEST_FILE).replace(out / MANIFEST_FILE)

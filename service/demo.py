@@ -11,6 +11,7 @@ It reads the benchmark's files directly (meta.json, images, labels.npz): no torc
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -214,7 +215,7 @@ def _play(bench: Path, scene: str, frames: int, K: int, urls: list[str], outdir:
                 if status != 200:
                     raise DemoError(f"/predict on UAV {k + 1}: {status} {body[:300]!r}")
                 summary = json.loads(headers.get("X-MCOP-Summary") or headers.get("x-mcop-summary"))
-                with np.load(_bytes_io(body)) as z:
+                with np.load(io.BytesIO(body)) as z:
                     out[collab] = (z["labels"], z["received_mask"], summary, wall)
             labels_alone, labels_collab = out[False][0], out[True][0]
             alone_cam.update(labels_alone, sem, m_cam)
@@ -254,12 +255,6 @@ def _play(bench: Path, scene: str, frames: int, K: int, urls: list[str], outdir:
         f"{res['latency_ms']['collaborative_median']:.0f} ms")
     log(f"  picture: {sheet}")
     return res
-
-
-def _bytes_io(data: bytes):
-    import io
-
-    return io.BytesIO(data)
 
 
 def _tile_row(image: Path, alone: np.ndarray, collab: np.ndarray, truth: np.ndarray, mask: np.ndarray,
