@@ -24,14 +24,14 @@ class EvalConfig:
     split: str = "val"
     uavs: int | None = None  # use the first N UAVs of each frame (default: all)
     threshold: float | None = None  # DMPG ξ override (default: the checkpoint's)
-    full: bool = False  # send every cell of the peers' grids (the DMPG ablation's "full")
+    select: str | None = None  # "dmpg" or "full" (every cell of the peers' grids); default: the checkpoint's
     max_frames: int | None = None
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     model, state = load_model(cfg.checkpoint)
-    if cfg.threshold is not None or cfg.full:
-        model = with_dmpg(model, cfg.threshold, "full" if cfg.full else None)
+    if cfg.threshold is not None or cfg.select is not None:
+        model = with_dmpg(model, cfg.threshold, cfg.select)
     ds = SynthDataset(cfg.data, split=cfg.split)
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:

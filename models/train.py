@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from mcop_edge.runtime import geometry as G
 
-from .checkpoint import read_checkpoint, save_checkpoint
+from .checkpoint import config_from_dict, read_checkpoint, save_checkpoint
 from .data.augment import AugmentConfig, augment_camera
 from .data.reader import SynthDataset
 from .network.config import network_config
@@ -34,8 +34,9 @@ class TrainConfig:
     preset: str = "tiny"
     collab: bool = True  # train with peers (supervised in mask_swarm) or alone (mask_camera)
     compress: str = "aar"
-    aar_straight_through: bool = False
+    aar_straight_through: bool = True  # task-loss gradient through AAR's valid mask (docs/MODEL.md)
     threshold: float = 0.8  # DMPG ξ
+    select: str = "dmpg"  # what peers send in training: "dmpg" (request ∩ support) or "full" (every cell)
     epochs: int = 6
     lr: float | None = None  # default: the preset's (tiny 1e-3, paper 2e-4)
     weight_decay: float = 1e-4
@@ -93,9 +94,27 @@ class SwarmTorchDataset(Dataset):
 
 
 def build_model(cfg: TrainConfig) -> MCOP:
-    net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold),
-                         aar_straight_through=cfg.aar_straight_through)
+    net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
+                         aar_straight_through=cfg.aar_straight_through and cfg.compress == "aar")
     return MCOP(net)
+
+
+# TrainConfig fields a resumed run must share with the run it continues (the schedule and batch order
+# depend on them); max_steps may change, which is how a run is stopped early and continued.
+RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs")
+
+
+def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
+    """ValueError naming what differs when `cfg` would continue `state` with another model or schedule."""
+    saved = config_from_dict(state["config"])
+    diffs = [f"{f.name}: {getattr(saved, f.name)!r} in the run, {getattr(model.cfg, f.name)!r} now"
+             for f in dataclasses.fields(saved) if getattr(saved, f.name) != getattr(model.cfg, f.name)]
+    old = state.get("train", {})
+    diffs += [f"{k}: {old[k]!r} in the run, {getattr(cfg, k)!r} now"
+              for k in RESUME_FIXED if k in old and old[k] != getattr(cfg, k)]
+    if diffs:
+        raise ValueError(f"--resume continues {cfg.out} with other settings than it was started with ("
+                         + "; ".join(diffs) + "); pass the original flags or choose another --out")
 
 
 def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossConfig) -> dict[str, torch.Tensor]:
@@ -132,6 +151,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     step, epoch0, seconds0 = 0, 0, 0.0
     if cfg.resume and (out / "last.pt").is_file():
         state = read_checkpoint(out / "last.pt")
+        check_resumable(state, model, cfg)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])

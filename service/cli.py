@@ -123,8 +123,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from mcop_edge.models.data.reader import DatasetError
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
-                         aar_straight_through=args.aar_straight_through,
-                         threshold=args.threshold, epochs=args.epochs, lr=args.lr, batch_frames=args.batch_frames,
+                         aar_straight_through=args.aar_straight_through, threshold=args.threshold,
+                         select=args.select, epochs=args.epochs, lr=args.lr, batch_frames=args.batch_frames,
                          seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
     if (Path(args.out) / "last.pt").exists() and not args.resume:
         raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "
@@ -147,7 +147,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         _check_writable_file(args.json)
     try:
         r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split, uavs=args.uavs,
-                                      threshold=args.threshold, full=args.full, max_frames=args.max_frames),
+                                      threshold=args.threshold, select=args.select, max_frames=args.max_frames),
                         progress=not args.quiet)
     except (CheckpointError, DatasetError, ValueError) as e:
         raise CliError(str(e)) from None
@@ -327,9 +327,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
     p.add_argument("--collab", type=_on_off, default=True, help="on (default): train with peers; off: alone")
     p.add_argument("--compress", default="aar", choices=["aar", "avg", "conv", "none"])
-    p.add_argument("--aar-straight-through", action="store_true",
-                   help="let the task loss reach AAR's occupancy logits through the valid mask (training only)")
+    p.add_argument("--aar-straight-through", type=_on_off, default=True, metavar="on|off",
+                   help="on (default): the task loss also reaches AAR's occupancy logits through the valid "
+                        "mask; off: they learn from their BCE alone (the forward is the same either way)")
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
+    p.add_argument("--select", default="dmpg", choices=["dmpg", "full"],
+                   help="what peers send in training: dmpg (default) or full (every cell; the DMPG ablation)")
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
     p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
@@ -346,7 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
     p.add_argument("--uavs", type=positive_int, help="use the first N UAVs of each frame")
     p.add_argument("--threshold", type=_unit_float, help="DMPG threshold ξ (default: the checkpoint's)")
-    p.add_argument("--full", action="store_true", help="peers send every cell (no DMPG selection)")
+    p.add_argument("--select", choices=["dmpg", "full"],
+                   help="what peers send: dmpg (requested ∩ supported cells) or full (every cell); "
+                        "default: the checkpoint's")
     p.add_argument("--max-frames", type=positive_int)
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--quiet", action="store_true")

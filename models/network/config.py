@@ -32,7 +32,7 @@ class MCOPConfig:
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)
     aar_threshold: float = 0.5  # θ on the auxiliary occupancy probability
     # training only (the forward is the same either way, so it is not part of the model fingerprint):
-    # gradient of the task loss through M_z (docs/MODEL.md)
+    # gradient of the task loss through M_z (docs/MODEL.md); `mcop-edge train` turns it on by default
     aar_straight_through: bool = field(default=False, metadata={"training_only": True})
     dmpg: DMPGConfig = field(default_factory=DMPGConfig)
     lift_channels: int = 16

@@ -58,6 +58,24 @@ def test_stages_shapes_per_compress_mode(compress):
     assert logits.shape == (1, 7, 8, 16, 16) and labels_xyz(logits).shape == (1, 16, 16, 8)
 
 
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+def test_preset_shapes_of_a_swarm_forward(preset):
+    """Every preset's whole swarm forward, with shapes only (the meta device allocates no memory; the
+    paper preset has 61 M parameters and a 250 × 250 × 64 output grid)."""
+    cfg = network_config(preset)
+    with torch.device("meta"):
+        model = MCOP(cfg).eval()
+    (W_, H_), (X, Y, Z), (Xq, Yq, Zq) = cfg.image_size, cfg.output_grid.shape, cfg.query_grid.shape
+    B, K, N = 1, 2, cfg.num_cameras
+    with torch.no_grad():
+        out = model(torch.empty(B, K, N, H_, W_, 3, dtype=torch.uint8, device="meta"),
+                    torch.empty(B, K, N, 4, 4, device="meta"), torch.empty(B, K, 4, 4, device="meta"),
+                    torch.empty(B, K, device="meta"))
+    assert out["logits"].shape == (B, K, cfg.num_classes, Z, Y, X)
+    assert out["occupancy_logits"].shape == (B, K, Zq, Yq, Xq)
+    assert out["transmitted"].shape == (B, K, cfg.bev_channels, Yq, Xq)
+
+
 def test_zero_peers_run_and_collaboration_changes_the_prediction():
     torch.manual_seed(0)
     model = MCOP(micro(dmpg=DMPGConfig(mode="full"))).eval()

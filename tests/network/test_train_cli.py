@@ -23,12 +23,16 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "trained 2 steps" in r.stdout and (out / "model.pt").is_file() and (out / "last.pt").is_file()
     model, state = load_model(out / "model.pt")
-    assert state["train"]["max_steps"] == 2 and model.cfg.compress == "aar"
+    assert state["train"]["max_steps"] == 2 and model.cfg.compress == "aar" and model.cfg.aar_straight_through
     r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--quiet")
     assert r.returncode == 2 and "--resume" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "3", "--epochs", "1", "--resume",
             "--quiet")
     assert r.returncode == 0 and "trained 3 steps" in r.stdout  # one more step after the two resumed
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "4", "--epochs", "1", "--resume",
+            "--compress", "avg", "--seed", "3", "--quiet")
+    assert r.returncode == 2 and "compress: 'aar' in the run, 'avg' now" in r.stderr and "seed: 0" in r.stderr
+    assert torch.load(out / "last.pt", weights_only=False)["step"] == 3  # the refused resume changed nothing
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 3
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
             "--max-frames", "1", "--threshold", "0.6", "--json", str(tmp_path / "eval.json"), "--quiet")
@@ -36,6 +40,21 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     figures = json.loads((tmp_path / "eval.json").read_text())
     assert figures["dmpg_threshold"] == 0.6 and figures["cv_bytes"]["transmissions"] == 4 * 3
     assert "collaborative_in_mask_swarm" in r.stdout
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--select", "full", "--json", str(tmp_path / "full.json"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    full = json.loads((tmp_path / "full.json").read_text())
+    assert full["dmpg_mode"] == "full" and full["dmpg_threshold"] == model.cfg.dmpg.threshold
+    assert full["cv_bytes"]["mean"] > figures["cv_bytes"]["mean"]  # every cell, not just the requested ones
+
+
+def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
+    out = tmp_path / "full"
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
+            "--select", "full", "--quiet")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.dmpg.mode == "full" and state["train"]["select"] == "full"
 
 
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
@@ -45,6 +64,10 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "invalid choice: 'zip'" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--threshold", "1.5")
     assert r.returncode == 2 and "between 0 and 1" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--aar-straight-through", "yes")
+    assert r.returncode == 2 and "must be 'on' or 'off', got 'yes'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--select", "some")
+    assert r.returncode == 2 and "invalid choice: 'some'" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"))
     assert r.returncode == 2 and "not found" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"), "--split", "val")
