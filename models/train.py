@@ -95,7 +95,7 @@ class SwarmTorchDataset(Dataset):
 
 def build_model(cfg: TrainConfig) -> MCOP:
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
-                         aar_straight_through=cfg.aar_straight_through and cfg.compress == "aar")
+                         aar_straight_through=cfg.aar_straight_through)
     return MCOP(net)
 
 

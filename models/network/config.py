@@ -49,6 +49,8 @@ class MCOPConfig:
                              f"and num_heads={self.num_heads}")
         if self.compress not in COMPRESS_MODES:
             raise ValueError(f"unknown compress mode {self.compress!r}; choose one of {COMPRESS_MODES}")
+        if self.compress != "aar":  # only AAR has a valid mask; other modes store False, so configs compare equal
+            object.__setattr__(self, "aar_straight_through", False)
         for n, d in zip(self.output_grid.shape, self.query_downsample):
             if d < 1 or n % d:
                 raise ValueError(f"output grid {self.output_grid.shape} is not divisible by query_downsample "

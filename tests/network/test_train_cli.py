@@ -33,7 +33,6 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
             "--compress", "avg", "--seed", "3", "--quiet")
     assert r.returncode == 2 and "compress: 'aar' in the run, 'avg' now" in r.stderr and "seed: 0" in r.stderr
     assert torch.load(out / "last.pt", weights_only=False)["step"] == 3  # the refused resume changed nothing
-    assert torch.load(out / "last.pt", weights_only=False)["step"] == 3
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
             "--max-frames", "1", "--threshold", "0.6", "--json", str(tmp_path / "eval.json"), "--quiet")
     assert r.returncode == 0, r.stderr
