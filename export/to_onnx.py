@@ -32,6 +32,7 @@ import mcop_edge
 from mcop_edge.export import verify
 from mcop_edge.export.graphs import GRAPH_MODULES, graph_io
 from mcop_edge.export.options import DESCRIPTION, add_arguments
+from mcop_edge.export.runtime_forms import runtime_form
 from mcop_edge.models.checkpoint import CheckpointError, config_to_dict, load_model
 from mcop_edge.models.data.reader import DatasetError, SynthDataset
 from mcop_edge.models.network.mcop import MCOP
@@ -86,8 +87,9 @@ def export(cfg: ExportConfig, log=print) -> dict:
     try:
         meta = _metadata(model, cfg, val)
         io = graph_io(model)
+        shaped = runtime_form(model)  # the same function, in the shapes onnxruntime runs fast
         for name in GRAPH_NAMES:
-            _export_graph(model, name, io[name], tmp / f"{name}.onnx", cfg.opset)
+            _export_graph(shaped, name, io[name], tmp / f"{name}.onnx", cfg.opset)
             if cfg.simplify:
                 _simplify(tmp / f"{name}.onnx")
         log(f"exported {', '.join(GRAPH_NAMES)} (opset {cfg.opset}) in {time.perf_counter() - start:.1f} s")
@@ -205,7 +207,9 @@ def _parity(model: MCOP, engine: Engine, val: SynthDataset | None, cfg: ExportCo
     W, H = model.cfg.image_size
     N = model.cfg.num_cameras
     stages = {"random": verify.stage_parity(model, engine, rng.integers(0, 256, (N, H, W, 3), dtype=np.uint8),
-                                            verify.synthetic_rig(model), 55.0, rng)}
+                                            verify.synthetic_rig(model), 55.0, rng),
+              "random, cameras seeing no query": verify.stage_parity(
+                  model, engine, rng.integers(0, 256, (N, H, W, 3), dtype=np.uint8), verify.sky_rig(model), 55.0, rng)}
     chains = {}
     if val is not None:
         for scene, frame in val.keys[: cfg.parity_frames]:

@@ -102,6 +102,12 @@ def synthetic_rig(model: MCOP, altitude: float = 55.0, pitch_down_deg: float = 5
     return np.array(mats, dtype=np.float32)
 
 
+def sky_rig(model: MCOP, altitude: float = 55.0) -> np.ndarray:
+    """ego_to_pixel [N, 4, 4] of cameras pitched 60° up: no voxel query is in view (the encoder's
+    compacted attention then samples nothing, a shape the graphs must still run)."""
+    return synthetic_rig(model, altitude, pitch_down_deg=-60.0)
+
+
 def stage_parity(model: MCOP, engine: Engine, images: np.ndarray, ego_to_pixel: np.ndarray, altitude: float,
                  rng: np.random.Generator) -> dict:
     """Each graph against its torch stage on identical inputs (fusion gets the torch encoder's

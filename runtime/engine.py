@@ -6,6 +6,7 @@ mirror the network's stages: `encode` (every frame), `mask` (every frame), `fuse
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,17 +14,26 @@ import numpy as np
 import onnxruntime as ort
 
 from .manifest import GRAPH_NAMES, GraphSpec, Manifest, ModelError, TensorSpec, read_manifest
+from .providers import ProviderError, SessionSettings, session_options
 
 _ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32", "tensor(float16)": "float16"}
 
 
 @dataclass(frozen=True)
 class EngineOptions:
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # tried in order; CPU is always appended
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # cpu | openvino (or onnxruntime's names); CPU last
     intra_op_threads: int = 0  # 0: onnxruntime's default (one per physical core)
     inter_op_threads: int = 1
+    allow_spinning: bool = True  # intra-op threads spin after a run (onnxruntime's default)
+    openvino_precision: str = "f32"  # the OpenVINO provider's default on AMX CPUs is bf16
     warmup: bool = True  # run each graph once on load, so the first request is not the slowest
     check_sha256: bool = True
+    profile_prefix: str | None = None  # onnxruntime's per-node profiler (Chrome trace) under this prefix
+
+    @property
+    def session(self) -> SessionSettings:
+        return SessionSettings(self.intra_op_threads, self.inter_op_threads, self.allow_spinning,
+                               self.openvino_precision, self.profile_prefix)
 
 
 class Engine:
@@ -31,12 +41,14 @@ class Engine:
         self.dir = Path(model_dir)
         self.options = options
         self.manifest: Manifest = read_manifest(self.dir)
-        available = ort.get_available_providers()
-        missing = [p for p in options.providers if p not in available]
-        if missing:
-            raise ModelError(f"execution provider(s) {missing} not available; this onnxruntime has {available}")
-        self.providers = list(dict.fromkeys([*options.providers, "CPUExecutionProvider"]))
+        try:
+            session_options(options.providers, options.session)  # unknown or missing providers fail here
+        except ProviderError as e:
+            raise ModelError(str(e)) from None
+        self.load_seconds: dict[str, float] = {}  # session creation per graph (the cold start)
+        self.load_started: dict[str, float] = {}  # time.perf_counter() when each session began (trace alignment)
         self.sessions = {name: self._load(name, self.manifest.graphs[name]) for name in GRAPH_NAMES}
+        self.providers = self.sessions["encoder"].get_providers()  # what onnxruntime actually uses
         if options.warmup:
             self.warmup()
 
@@ -44,20 +56,21 @@ class Engine:
         path = self.dir / spec.file
         if not path.is_file():
             raise ModelError(f"{name} graph {path} not found")
+        start = self.load_started[name] = time.perf_counter()
         data = path.read_bytes()
         if self.options.check_sha256:
             digest = hashlib.sha256(data).hexdigest()
             if digest != spec.sha256:
                 raise ModelError(f"{path} has sha256 {digest[:16]}…, the manifest says {spec.sha256[:16]}…: "
                                  f"the file is damaged or from another export")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = self.options.intra_op_threads
-        so.inter_op_num_threads = self.options.inter_op_threads
-        so.log_severity_level = 3
+        so, providers = session_options(self.options.providers, self.options.session)
+        if so.enable_profiling:
+            so.profile_file_prefix = f"{self.options.profile_prefix}{name}"
         try:
-            session = ort.InferenceSession(data, so, providers=self.providers)
+            session = ort.InferenceSession(data, so, providers=providers)
         except Exception as e:  # onnxruntime raises its own exception types for bad protobufs
             raise ModelError(f"onnxruntime cannot load {path}: {str(e).strip().splitlines()[0]}") from None
+        self.load_seconds[name] = time.perf_counter() - start
         _check_io(path, "input", session.get_inputs(), spec.inputs)
         _check_io(path, "output", session.get_outputs(), spec.outputs)
         return session

@@ -5,8 +5,6 @@ with a 4xx (5xx only for a bug), and the daemon keeps serving.
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 import math
 import threading
@@ -22,13 +20,11 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import mcop_edge
-from mcop_edge.runtime import codec
-from mcop_edge.runtime import geometry as G
-from mcop_edge.runtime.bev_warp import src_from_dst, warp_features
+from mcop_edge.runtime import codec, node
 from mcop_edge.runtime.classes import CLASS_NAMES
-from mcop_edge.runtime.collab import aggregate, apply_budget, select
+from mcop_edge.runtime.collab import aggregate
 from mcop_edge.runtime.engine import Engine, EngineOptions
-from mcop_edge.runtime.images import ImageError, decode_image, encode_png, fit_to_model, scale_intrinsics
+from mcop_edge.runtime.images import ImageError, decode_image, fit_to_model, scale_intrinsics
 from mcop_edge.runtime.manifest import ModelError
 from mcop_edge.runtime.pipeline import UavState, encode_uav
 from mcop_edge.runtime.pose import (
@@ -42,11 +38,11 @@ from mcop_edge.runtime.pose import (
 )
 from mcop_edge.runtime.pose import ego_to_pixel as pose_ego_to_pixel
 from mcop_edge.runtime.pose_buffer import PoseUnavailable
-from mcop_edge.runtime.topdown import top_down
 
 from .config import ServeConfig
 from .metrics import Metrics
 from .peers import BLOB_TYPE, HMAC_HEADER, REQUEST_TYPE, PeerClient, sign, verify
+from .responses import FORMATS, prediction_body
 
 MAX_REQUEST_BYTES = 1 << 20
 
@@ -84,7 +80,8 @@ class Daemon:
 
     def load(self) -> None:
         self.engine = Engine(self.cfg.models, EngineOptions(providers=self.cfg.providers,
-                                                            intra_op_threads=self.cfg.threads))
+                                                            intra_op_threads=self.cfg.threads,
+                                                            allow_spinning=self.cfg.spinning))
         n = self.engine.manifest.num_cameras
         if len(self.cfg.cameras) != n:
             raise ModelError(f"the model has {n} camera(s) {list(self.engine.manifest.camera_names)}; "
@@ -168,9 +165,7 @@ class Daemon:
             entry = {"peer": a.peer, "status": a.status, "ms": round(a.ms, 1), "bytes": len(a.blob)}
             if a.status == "ok":
                 try:
-                    blob = codec.decode_blob(a.blob, max_cells=Y * X, expect=(C, Y, X))
-                    if blob.receiver != self.cfg.uav_id:
-                        raise codec.CodecError(f"blob is addressed to UAV {blob.receiver}")
+                    blob = node.read_blob(a.blob, man, self.cfg.uav_id)
                     feats.append(blob.dense())
                     cells.append(blob.cells)
                     entry |= {"cells": int(blob.cells.sum()), "sender": blob.sender}
@@ -202,14 +197,7 @@ class Daemon:
             frame = self.latest
         if frame is None or abs(frame.time_us - req.time_us) > self.cfg.frame_tolerance_ms * 1e3:
             return None
-        ego_pose = G.world_from_ego(np.array(req.position), req.yaw)
-        A = src_from_dst(ego_pose, frame.state.world_from_ego)
-        feats, cells = select(frame.state.bev_feat, frame.state.support, req.request, man.bev, A, man.quality.mode)
-        if req.budget is not None:
-            quality = warp_features(frame.state.quality[None], man.bev, A)[0]
-            cells = apply_budget(cells, quality, man.bev_channels, req.budget, self.cfg.value_dtype)
-        blob = codec.encode_blob(feats * cells[None], cells, self.cfg.uav_id, req.ego, frame.time_us,
-                                 self.cfg.value_dtype)
+        blob = node.answer(frame.state, frame.time_us, req, man, self.cfg.uav_id, self.cfg.value_dtype)
         self.metrics.inc("mcop_blob_bytes_sent_total", len(blob))
         return blob
 
@@ -373,7 +361,7 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
         t_start = time.perf_counter()
         images, fields = await form_parts(request)
         fmt = fields.get("format", "json")
-        if fmt not in ("json", "npz", "png"):
+        if fmt not in FORMATS:
             raise ApiError(400, "bad format", f"format must be json, npz or png, got {fmt!r}")
         collaborate = fields.get("collaborate", "true").lower() not in ("0", "false", "no", "off")
         f, ms = await run_in_threadpool(daemon.encode, images, fields.get("pose"), time_of(fields))
@@ -396,20 +384,9 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
         summary = {"uav_id": cfg.uav_id, "timestamp_us": f.time_us, "collaborate": collaborate, "peers": report,
                    "bytes_received": nbytes, "received_cells": int(mask.sum()),
                    "latency_ms": {k: round(v, 1) for k, v in ms.items()}}
-        if fmt == "npz":
-            buf = io.BytesIO()
-            np.savez_compressed(buf, labels=labels, confidence=conf, received_mask=mask,
-                                request=f.state.request, support=f.state.support)
-            return Response(buf.getvalue(), media_type="application/x-npz",
-                            headers={"X-MCOP-Summary": json.dumps(summary)})
-        if fmt == "png":
-            return Response(encode_png(np.repeat(np.repeat(top_down(labels), 4, 0), 4, 1)), media_type="image/png",
-                            headers={"X-MCOP-Summary": json.dumps(summary)})
-        counts = np.bincount(labels.reshape(-1), minlength=len(CLASS_NAMES))
-        return {**summary, "shape": list(labels.shape), "layout": "[X, Y, Z] uint8 class ids",
-                "class_counts": {n: int(c) for n, c in zip(CLASS_NAMES, counts)},
-                "mean_confidence": round(float(conf.mean()), 4),
-                "labels_b64": base64.b64encode(labels.tobytes()).decode()}
+        body, media = prediction_body(fmt, summary, labels, conf, mask, f.state.request, f.state.support)
+        headers = {} if fmt == "json" else {"X-MCOP-Summary": json.dumps(summary)}
+        return Response(body, media_type=media, headers=headers)
 
     @app.post("/v1/collab/request")
     async def collab_request(request: Request):

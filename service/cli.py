@@ -204,6 +204,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from mcop_edge.runtime.manifest import ModelError
+    from mcop_edge.runtime.providers import ProviderError, share_thread_pool
     from mcop_edge.service.app import Daemon, create_app
     from mcop_edge.service.config import ConfigError, load_config
 
@@ -211,10 +212,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         cfg = load_config(args.config, models=args.models, uav_id=args.uav_id, host=args.host, port=args.port,
                           mavlink=args.mavlink, origin=args.origin, peers=args.peer, deadline_ms=args.deadline_ms,
                           frame_tolerance_ms=args.frame_tolerance_ms, swarm_key=args.swarm_key,
-                          value_dtype=args.value_dtype, byte_budget=args.byte_budget, threads=args.threads)
+                          value_dtype=args.value_dtype, byte_budget=args.byte_budget, threads=args.threads,
+                          thread_pool=args.thread_pool, spinning=False if args.no_spinning else None,
+                          providers=args.providers)
+        if cfg.thread_pool == "shared":
+            share_thread_pool(cfg.threads)
         daemon = Daemon(cfg)
         daemon.load()
-    except (ConfigError, ModelError, ValueError) as e:
+    except (ConfigError, ModelError, ProviderError, ValueError) as e:
         raise CliError(str(e)) from None
     print(f"mcop-edge serve: UAV {cfg.uav_id} on http://{cfg.host}:{cfg.port} (model {cfg.models}, "
           f"{len(cfg.peers)} peer(s), pose from {cfg.mavlink or 'requests'})", flush=True)
@@ -404,8 +409,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--value-dtype", choices=["fp16", "int8"], help="of the blobs sent (default fp16)")
     p.add_argument("--byte-budget", type=positive_int, help="ask peers for blobs of at most this many bytes")
     p.add_argument("--threads", type=_int_at_least(0, "non-negative"), help="onnxruntime intra-op threads")
+    p.add_argument("--thread-pool", choices=["shared", "per_session"],
+                   help="one onnxruntime thread pool for the three graphs (default) or one per graph")
+    p.add_argument("--no-spinning", action="store_true", help="per_session pools: threads sleep after each run")
+    p.add_argument("--providers", nargs="+", metavar="EP", help="cpu (default) or openvino (the openvino extra)")
     p.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_serve)
+
+    from . import profile_cli
+
+    profile_cli.add_parser(sub)
 
     p = sub.add_parser("demo", help="K daemons + K simulated autopilots on loopback playing a benchmark scene",
                        description="Start one `serve` and one `sim-autopilot` process per UAV, play frames of a "

@@ -83,7 +83,9 @@ class ServeConfig:
     byte_budget: int | None = None  # asked of peers per blob
     max_upload_mb: float = 20.0
     threads: int = 0  # onnxruntime intra-op threads (0: its default)
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    thread_pool: str = "shared"  # shared: one pool for the three graphs; per_session: one pool each
+    spinning: bool = True  # per_session pools: threads spin after a run (onnxruntime's default)
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # or "openvino" (the openvino extra)
     cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (CameraConfig(),))
 
     def __post_init__(self) -> None:
@@ -93,6 +95,8 @@ class ServeConfig:
             raise ConfigError(f"port must be in 1..65535, got {self.port}")
         if self.deadline_ms <= 0 or self.frame_tolerance_ms <= 0 or self.max_upload_mb <= 0:
             raise ConfigError("deadline_ms, frame_tolerance_ms and max_upload_mb must be positive")
+        if self.thread_pool not in ("shared", "per_session"):
+            raise ConfigError(f"thread_pool must be shared or per_session, got {self.thread_pool!r}")
         if self.value_dtype not in ("fp16", "int8"):
             raise ConfigError(f"value_dtype must be fp16 or int8, got {self.value_dtype!r}")
         if self.byte_budget is not None and self.byte_budget < 40:
@@ -162,6 +166,10 @@ def _from_env(name: str, text: str):
             return float(text)
         except ValueError:
             raise ConfigError(f"{ENV_PREFIX}{name.upper()} must be a number, got {text!r}") from None
+    if name == "spinning":
+        if text.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+            raise ConfigError(f"{ENV_PREFIX}SPINNING must be true or false, got {text!r}")
+        return text.lower() in ("1", "true", "yes", "on")
     if name == "cameras":
         raise ConfigError("cameras can be set in the TOML file only")
     return text

@@ -98,7 +98,8 @@ def test_manifest_matches_the_graphs(exported):
 def test_parity_report_within_tolerance(exported):
     _, manifest = exported
     p = manifest["parity"]
-    assert len(p["stage"]) == 1 + 4  # one random input, 4 UAVs of one val frame
+    assert len(p["stage"]) == 2 + 4  # two random inputs (one with no query in view), 4 UAVs of one val frame
+    assert p["stage"]["random, cameras seeing no query"]["label_agreement"] >= 0.999
     assert p["worst_stage"]["bev_feat_rel_err"] < 1e-4 and p["worst_stage"]["logits_rel_err"] < 1e-4
     assert p["worst_stage"]["label_agreement"] >= 0.999
     assert p["worst_chain"]["collaborative_label_agreement"] >= 0.999
@@ -173,7 +174,7 @@ def test_damaged_graphs_and_manifests_give_clear_errors(exported, tmp_path):
         Engine(m2)
     with pytest.raises(ModelError, match="manifest.json not found"):
         Engine(tmp_path)
-    with pytest.raises(ModelError, match="not available"):
+    with pytest.raises(ModelError, match="unknown execution provider 'NoSuchExecutionProvider'; choose cpu"):
         Engine(out, EngineOptions(providers=("NoSuchExecutionProvider",)))
 
 
@@ -229,7 +230,7 @@ def test_script_exports_and_prints_the_report(checkpoint, tmp_path):
     r = _cli("--checkpoint", str(checkpoint), "--out", str(tmp_path / "m"), "--json", str(tmp_path / "r.json"),
              script=True)
     assert r.returncode == 0, r.stderr
-    assert "parity (worst of 1 inputs)" in r.stdout and "mcop-edge serve --models" in r.stdout
+    assert "parity (worst of 2 inputs)" in r.stdout and "mcop-edge serve --models" in r.stdout
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["export"]["opset"] == 17 and sorted(p.name for p in (tmp_path / "m").iterdir()) == [
         "encoder.onnx", "fusion.onnx", "manifest.json", "mask.onnx"]

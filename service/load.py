@@ -1,0 +1,209 @@
+"""`mcop-edge profile --url`: load on a running daemon's `/predict`, in the two ways load tools
+offer (Triton's perf_analyzer, wrk2): a fixed concurrency (closed loop: each of C clients sends
+its next request when the last answers) or a fixed offered rate (open loop: requests leave on a
+schedule whether or not earlier ones have answered; latency counts from the scheduled time, so a
+stalled server is not hidden). Always bounded by a request count and a duration.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import threading
+import time
+import urllib.parse
+import uuid
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+from mcop_edge.runtime.stats import summary
+
+from .profile_input import UavInput
+
+
+class LoadError(ValueError):
+    """Settings of the load mode that cannot work; the message says which."""
+
+
+@dataclass(frozen=True)
+class LoadConfig:
+    url: str  # the daemon's base URL, e.g. http://127.0.0.1:8101
+    requests: int = 100
+    concurrency: int | None = None  # closed loop with this many clients
+    rate: float | None = None  # open loop at this many requests per second
+    duration_s: float = 60.0  # stop issuing after this long, whatever `requests` says
+    timeout_s: float = 10.0  # per request
+    collaborate: bool = True
+    response_format: str = "json"
+    max_in_flight: int = 64  # open loop: requests beyond this many outstanding are counted as not sent
+
+    def __post_init__(self) -> None:
+        parts = urllib.parse.urlsplit(self.url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise LoadError(f"--url must be http://HOST[:PORT], got {self.url!r}")
+        if (self.concurrency is None) == (self.rate is None):
+            raise LoadError("give exactly one of --concurrency and --rate")
+        if self.requests < 1 or self.duration_s <= 0 or self.timeout_s <= 0:
+            raise LoadError("--requests, --duration and --timeout must be positive")
+        if self.concurrency is not None and not 1 <= self.concurrency <= 256:
+            raise LoadError(f"--concurrency must be 1..256, got {self.concurrency}")
+        if self.rate is not None and not 0 < self.rate <= 10_000:
+            raise LoadError(f"--rate must be in (0, 10000] requests/s, got {self.rate}")
+
+
+def daemon_info(cfg: LoadConfig) -> dict:
+    """The daemon's `/v1/info` (its model's image size and cameras); LoadError when it does not answer."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(cfg.url.rstrip("/") + "/v1/info", timeout=cfg.timeout_s) as r:
+            return json.loads(r.read())
+    except (OSError, ValueError, urllib.error.URLError) as e:
+        raise LoadError(f"no mcop-edge daemon answers at {cfg.url}: {getattr(e, 'reason', e)}") from None
+
+
+def predict_form(uav: UavInput, fmt: str, collaborate: bool) -> tuple[bytes, str]:
+    """The multipart body of a `/predict` as curl sends it: the images and the pose (ENU position,
+    MAVLink NED/FRD attitude of a level UAV with the frame's heading)."""
+    import math
+
+    yaw_ned = math.pi / 2 - uav.yaw  # ENU heading of x → NED yaw
+    pose = {"position": list(uav.position), "attitude": {"roll": 0.0, "pitch": 0.0, "yaw": yaw_ned}}
+    boundary = uuid.uuid4().hex
+    parts = [f'--{boundary}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
+             for k, v in (("pose", json.dumps(pose)), ("format", fmt), ("collaborate", str(collaborate).lower()))]
+    for i, data in enumerate(uav.jpegs):
+        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="images"; filename="cam{i}.jpg"\r\n'
+                     f"Content-Type: image/jpeg\r\n\r\n".encode() + data + b"\r\n")
+    parts.append(f"--{boundary}--\r\n".encode())
+    return b"".join(parts), f"multipart/form-data; boundary={boundary}"
+
+
+class _Client:
+    """One keep-alive HTTP connection per thread."""
+
+    def __init__(self, cfg: LoadConfig) -> None:
+        p = urllib.parse.urlsplit(cfg.url)
+        self.host, self.port, self.timeout = p.hostname, p.port or 80, cfg.timeout_s
+        self.path = (p.path.rstrip("/") or "") + "/predict"
+        self.local = threading.local()
+
+    def post(self, body: bytes, ctype: str) -> tuple[str, float | None]:
+        """(status: an HTTP code or an error kind, the daemon's own total ms when it answered 200)."""
+        conn = getattr(self.local, "conn", None)
+        if conn is None:
+            conn = self.local.conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
+        try:
+            conn.request("POST", self.path, body=body, headers={"Content-Type": ctype})
+            r = conn.getresponse()
+            data = r.read()
+            server_ms = None
+            if r.status == 200:
+                summary_text = r.getheader("X-MCOP-Summary") or data.decode(errors="replace")
+                try:
+                    server_ms = json.loads(summary_text)["latency_ms"]["total"]
+                except (ValueError, KeyError, TypeError):
+                    server_ms = None
+            return str(r.status), server_ms
+        except TimeoutError:
+            self._reset()
+            return "timeout", None
+        except (OSError, http.client.HTTPException) as e:
+            self._reset()
+            return type(e).__name__, None
+
+    def _reset(self) -> None:
+        conn = getattr(self.local, "conn", None)
+        if conn is not None:
+            conn.close()
+        self.local.conn = None
+
+
+def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
+    """Drive `/predict` as `cfg` says; latency percentiles (client side and the daemon's own),
+    throughput, and answers by status."""
+    from tqdm import tqdm
+
+    body, ctype = predict_form(uav, cfg.response_format, cfg.collaborate)
+    client = _Client(cfg)
+    lock = threading.Lock()
+    latencies, server, statuses = [], [], Counter()
+    bar = tqdm(total=cfg.requests, desc="load", unit="req", disable=not progress, leave=False)
+    start = time.perf_counter()
+    deadline = start + cfg.duration_s
+
+    def one(scheduled: float) -> None:
+        status, server_ms = client.post(body, ctype)
+        done = time.perf_counter()
+        with lock:
+            statuses[status] += 1
+            if status == "200":
+                latencies.append((done - scheduled) * 1e3)
+                if server_ms is not None:
+                    server.append(server_ms)
+            bar.update(1)
+
+    issued = not_sent = 0
+    if cfg.concurrency is not None:
+        counter = iter(range(cfg.requests))
+        counter_lock = threading.Lock()
+
+        def worker() -> None:
+            nonlocal issued
+            while time.perf_counter() < deadline:
+                with counter_lock:
+                    if next(counter, None) is None:
+                        return
+                    issued += 1
+                one(time.perf_counter())
+
+        threads = [threading.Thread(target=worker, daemon=True) for _ in range(cfg.concurrency)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(cfg.duration_s + cfg.timeout_s + 5)
+    else:
+        in_flight = threading.BoundedSemaphore(cfg.max_in_flight)
+        with ThreadPoolExecutor(max_workers=cfg.max_in_flight) as pool:
+            for i in range(cfg.requests):
+                scheduled = start + i / cfg.rate
+                if scheduled >= deadline:
+                    break
+                time.sleep(max(0.0, scheduled - time.perf_counter()))
+                if not in_flight.acquire(blocking=False):
+                    not_sent += 1
+                    continue
+                issued += 1
+
+                def task(s=scheduled):
+                    try:
+                        one(s)
+                    finally:
+                        in_flight.release()
+
+                pool.submit(task)
+    elapsed = time.perf_counter() - start
+    bar.close()
+    ok = statuses.get("200", 0)
+    return {"url": cfg.url, "mode": "concurrency" if cfg.concurrency is not None else "rate",
+            "concurrency": cfg.concurrency, "offered_rate": cfg.rate, "requests_asked": cfg.requests,
+            "issued": issued, "not_sent": not_sent, "seconds": elapsed, "throughput_per_s": ok / elapsed,
+            "statuses": dict(sorted(statuses.items())), "errors": sum(v for k, v in statuses.items() if k != "200"),
+            "latency_ms": summary(latencies), "server_total_ms": summary(server), "collaborate": cfg.collaborate}
+
+
+def render_load(r: dict) -> str:
+    how = f"concurrency {r['concurrency']}" if r["mode"] == "concurrency" else f"offered {r['offered_rate']:g} req/s"
+    skipped = f" ({r['not_sent']} not sent: too many in flight)" if r["not_sent"] else ""
+    lines = [f"mcop-edge profile --url {r['url']}: {how}, {r['issued']} of {r['requests_asked']} requests sent"
+             f"{skipped} in {r['seconds']:.1f} s, {r['throughput_per_s']:.2f} answered/s",
+             "statuses: " + ", ".join(f"{k} × {v}" for k, v in r["statuses"].items())]
+    for name, key in (("client latency", "latency_ms"), ("daemon total", "server_total_ms")):
+        s = r[key]
+        if s.get("n"):
+            lines.append(f"{name + ' (ms)':<22}" + "  ".join(f"{c} {s[c]:.1f}" for c in
+                                                             ("min", "p50", "p90", "p95", "p99", "max"))
+                         + f"  mean {s['mean']:.1f} ± {s['std']:.1f}")
+    return "\n".join(lines)

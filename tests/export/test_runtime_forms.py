@@ -1,0 +1,87 @@
+"""The export's runtime forms compute what the training modules compute (export/runtime_forms.py):
+on the bundled model, on random models with several cameras and levels, and with cameras that
+see no voxel query; and their exported graphs run in onnxruntime on those shapes too."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mcop_edge.export import verify
+from mcop_edge.export.runtime_forms import runtime_form
+from mcop_edge.models.checkpoint import load_model
+from mcop_edge.models.network.config import network_config
+from mcop_edge.models.network.mcop import MCOP
+from mcop_edge.runtime import geometry as G
+
+BUNDLED = "models/zoo/tiny/model.pt"
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max().clamp(min=1e-12))
+
+
+def _rig(model: MCOP, pitch_down_deg: float, yaw_offset: float = 0.0) -> torch.Tensor:
+    W, H = model.cfg.image_size
+    K = G.intrinsics(W, H, math.radians(90.0))
+    mats = []
+    for i in range(model.cfg.num_cameras):
+        ego_from_cam = G.rigid(G.camera_mount(yaw_offset + 2 * math.pi * i / model.cfg.num_cameras,
+                                              math.radians(pitch_down_deg)), np.array([0.0, 0.0, 55.0]))
+        mats.append(G.ego_to_pixel(K, G.invert_rigid(ego_from_cam)))
+    return torch.tensor(np.array(mats), dtype=torch.float32)[None]
+
+
+def _compare(model: MCOP, images: torch.Tensor, e2p: torch.Tensor) -> dict:
+    fast = runtime_form(model)
+    with torch.no_grad():
+        a, b = model.encode(images, e2p), fast.encode(images, e2p)
+        C, Yq, Xq = a["bev_feat"].shape[1:]
+        received = torch.randn(1, C, Yq, Xq)
+        cells = torch.rand(1, Yq, Xq) < 0.5
+        la = model.fuse(a["occ_feat"], received * cells[:, None], cells)
+        lb = fast.fuse(a["occ_feat"], received * cells[:, None], cells)
+    return {"occ": _rel(b["occ_feat"], a["occ_feat"]), "bev": _rel(b["bev_feat"], a["bev_feat"]),
+            "logits": _rel(lb, la), "labels": float((la.argmax(1) == lb.argmax(1)).float().mean())}
+
+
+@pytest.mark.parametrize("pitch", [50.0, 89.0, -60.0])  # oblique, straight down, seeing nothing
+def test_bundled_model_runtime_form_equals_reference(pitch):
+    model, _ = load_model(BUNDLED)
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    r = _compare(model.eval(), images, _rig(model, pitch))
+    assert r["occ"] < 1e-5 and r["bev"] < 1e-5 and r["logits"] < 1e-5, r
+    assert r["labels"] > 0.9999, r
+
+
+def test_several_cameras_and_levels_runtime_form_equals_reference():
+    torch.manual_seed(0)
+    cfg = network_config("tiny", num_cameras=3, fpn_extra_levels=1, image_size=(192, 96))
+    model = MCOP(cfg).eval()
+    for m in model.modules():  # non-trivial sampling offsets and weights
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, std=0.2)
+    images = torch.randint(0, 256, (1, 3, 96, 192, 3), dtype=torch.uint8)
+    r = _compare(model, images, _rig(model, 40.0, yaw_offset=0.3))
+    assert r["occ"] < 1e-5 and r["bev"] < 1e-5 and r["logits"] < 1e-5, r
+
+
+def test_exported_encoder_runs_when_no_query_is_seen(tmp_path):
+    """The compacted attention samples an empty set: onnxruntime must still give the reference."""
+    import onnxruntime as ort
+
+    from mcop_edge.export.to_onnx import _export_graph
+    from mcop_edge.export.graphs import graph_io
+
+    model, _ = load_model(BUNDLED)
+    model.eval()
+    io = graph_io(model)
+    _export_graph(runtime_form(model), "encoder", io["encoder"], tmp_path / "encoder.onnx", 17)
+    session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
+    for rig in (verify.sky_rig(model), verify.synthetic_rig(model)):
+        occ, _ = session.run(None, {"images": images, "ego_to_pixel": rig})
+        with torch.no_grad():
+            ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0]
+        assert _rel(torch.from_numpy(occ), ref) < 1e-4
