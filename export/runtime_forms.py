@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mcop_edge.models.network.cafi import CAFI, OccupancyHead
+from mcop_edge.models.network.cafi import OccupancyHead
 from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.models.network.safe import CrossVoxelAttention, VoxelImageAttention
 
@@ -140,57 +140,25 @@ class FastCrossVoxelAttention(nn.Module):
         return self.output_proj(out.t())[None]
 
 
-class FastCAFI(nn.Module):
-    """`CAFI` whose upsampling runs in the output's (X, Y, Z) order: the smallest volume is
-    transposed once, and the kernels of the transposed convolutions are transposed with it, so
-    that the head can write [X, Y, Z, classes] directly (no transpose of the full-size logits)."""
-
-    def __init__(self, ref: CAFI) -> None:
-        super().__init__()
-        self.lift, self.fuse, self.res = copy.deepcopy(ref.lift), copy.deepcopy(ref.fuse), copy.deepcopy(ref.res)
-        self.register_buffer("height", ref.height.clone(), persistent=False)
-        self.up = copy.deepcopy(ref.up)
-        for m in self.up:
-            if isinstance(m, nn.ConvTranspose3d):  # [in, out, kz, ky, kx] → [in, out, kx, ky, kz]
-                m.weight = nn.Parameter(m.weight.detach().permute(0, 1, 4, 3, 2).contiguous())
-                m.kernel_size, m.stride = m.kernel_size[::-1], m.stride[::-1]
-                m.padding, m.output_padding, m.dilation = m.padding[::-1], m.output_padding[::-1], m.dilation[::-1]
-
-    def forward(self, occ: torch.Tensor, received: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """The reference's inputs → voxel features [B, C_out, Z, Y, X], stored as [B, C_out, X, Y, Z]."""
-        B, _, Z, Y, X = occ.shape
-        bev = torch.cat([received, mask[:, None].to(occ.dtype)], 1)
-        vol = torch.cat([bev[:, :, None].expand(-1, -1, Z, -1, -1), self.height.to(occ.dtype).expand(B, 1, Z, Y, X)], 1)
-        x = self.res(self.fuse(torch.cat([occ, self.lift(vol)], 1)))  # [B, fuse, Z', Y', X']
-        return self.up(x.permute(0, 1, 4, 3, 2)).permute(0, 1, 4, 3, 2)
-
-
 class FastOccupancyHead(nn.Module):
-    """`OccupancyHead` with Softplus(y) = Relu(y) + Log(1 + Exp(-|y|)), in chunks along x, and the
-    last layer as a matrix product that writes [X, Y, Z, classes] (its input comes from
-    `FastCAFI`, stored in (X, Y, Z) order)."""
+    """`OccupancyHead` with Softplus(y) = Relu(y) + Log(1 + Exp(-|y|)), in chunks along z."""
 
     def __init__(self, ref: OccupancyHead, chunks: int = HEAD_CHUNKS) -> None:
         super().__init__()
-        first, _, second = ref.mlp
-        self.first = copy.deepcopy(first)
-        self.register_buffer("w2", second.weight.detach()[:, :, 0, 0, 0].t().contiguous())  # [hidden, classes]
-        self.register_buffer("b2", second.bias.detach().clone())
+        self.mlp = copy.deepcopy(ref.mlp)
         self.chunks = chunks
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [1, C, Z, Y, X] → logits [1, classes, Z, Y, X] (stored as [X, Y, Z, classes])."""
-        x = x.permute(0, 1, 4, 3, 2)  # [1, C, X, Y, Z]: undoes FastCAFI's view
-        _, _, X, Y, Z = x.shape
+        """x [B, C, Z, Y, X] → logits [B, classes, Z, Y, X]."""
+        first, _, second = self.mlp
         outs = []
-        for part in x.chunk(min(self.chunks, X), dim=2):
-            y = self.first(part).flatten(2)[0]  # [hidden, x·Y·Z]
-            y = torch.relu(y) + torch.log(1.0 + torch.exp(-y.abs()))
-            outs.append(torch.addmm(self.b2, y.t(), self.w2))  # [x·Y·Z, classes]
-        return torch.cat(outs, 0).view(1, X, Y, Z, -1).permute(0, 4, 3, 2, 1)
+        for part in x.chunk(min(self.chunks, x.shape[2]), dim=2):
+            y = first(part)
+            outs.append(second(torch.relu(y) + torch.log(1.0 + torch.exp(-y.abs()))))
+        return torch.cat(outs, 2)
 
 
-def runtime_form(model: MCOP) -> MCOP:
+def runtime_form(model: MCOP, head_chunks: int = HEAD_CHUNKS) -> MCOP:
     """A copy of `model` (eval mode) whose hot modules are the forms above; `model` is untouched."""
     fast = copy.deepcopy(model).eval()
     W, H = fast.cfg.image_size
@@ -198,8 +166,7 @@ def runtime_form(model: MCOP) -> MCOP:
     for layer in fast.safe.layers:
         layer.image_attn = FastVoxelImageAttention(layer.image_attn, shapes)
         layer.voxel_attn = FastCrossVoxelAttention(layer.voxel_attn)
-    fast.cafi = FastCAFI(fast.cafi)
-    fast.head = FastOccupancyHead(fast.head)
+    fast.head = FastOccupancyHead(fast.head, head_chunks)
     return fast
 
 

@@ -12,11 +12,11 @@ import os
 import sys
 from pathlib import Path
 
+from .cli_util import CliError
+from .cli_util import check_writable_file as _check_writable_file
+from .cli_util import write_text as _write_text
+
 PROG = "mcop-edge"
-
-
-class CliError(Exception):
-    """A user error: printed as `mcop-edge <cmd>: error: <message>`, exit code 2."""
 
 
 def _int_at_least(minimum: int, what: str):
@@ -139,29 +139,52 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    ev = _need_extra("mcop_edge.models.evaluate", "train")
-    from mcop_edge.models.checkpoint import CheckpointError
-    from mcop_edge.models.data.reader import DatasetError
-
+    if (args.checkpoint is None) == (args.models is None):
+        raise CliError("give --checkpoint (PyTorch) or --models (the exported graphs under onnxruntime)")
     if args.json:
         _check_writable_file(args.json)
-    try:
-        r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split, uavs=args.uavs,
-                                      threshold=args.threshold, select=args.select, max_frames=args.max_frames),
-                        progress=not args.quiet)
-    except (CheckpointError, DatasetError, ValueError) as e:
-        raise CliError(str(e)) from None
+    if args.models:
+        r = _eval_graphs(args)
+    else:
+        ev = _need_extra("mcop_edge.models.evaluate", "train")
+        from mcop_edge.models.checkpoint import CheckpointError
+        from mcop_edge.models.data.reader import DatasetError
+
+        try:
+            r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split,
+                                          uavs=args.uavs, threshold=args.threshold, select=args.select,
+                                          max_frames=args.max_frames), progress=not args.quiet)
+        except (CheckpointError, DatasetError, ValueError) as e:
+            raise CliError(str(e)) from None
     for name in ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm"):
         s = r[name]
         miou = "n/a" if s["miou"] is None else f"{100 * s['miou']:.2f}"
         geo = "n/a" if s["geometric_iou"] is None else f"{100 * s['geometric_iou']:.2f}"
         print(f"{name:28s} mIoU {miou:>6s}  geometric IoU {geo:>6s}")
+    if args.models:
+        if args.json:
+            _write_text(args.json, json.dumps(r, indent=1) + "\n")
+        return 0
     cv = r["cv_bytes"]
     print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
           f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
     if args.json:
         _write_text(args.json, json.dumps(r, indent=1) + "\n")
     return 0
+
+
+def _eval_graphs(args: argparse.Namespace) -> dict:
+    from mcop_edge.runtime.manifest import ModelError
+    from mcop_edge.service.eval_graphs import evaluate_graphs
+    from mcop_edge.service.profile_input import InputError
+
+    for flag in ("uavs", "threshold", "select"):
+        if getattr(args, flag) is not None:
+            raise CliError(f"--{flag} applies to --checkpoint only (the graphs' ξ and selection are fixed at export)")
+    try:
+        return evaluate_graphs(args.models, args.data, args.split, args.max_frames, progress=not args.quiet)
+    except (ModelError, InputError, ValueError) as e:
+        raise CliError(str(e)) from None
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -261,27 +284,6 @@ def _stats(root: Path, json_path: str | None) -> int:
     return 0
 
 
-def _check_writable_file(path: str | Path) -> None:
-    """Refuse early a file that could not be written later (missing parents are created then)."""
-    p = Path(path)
-    if p.is_dir():
-        raise CliError(f"{p} is a folder; give a file name")
-    parent = p.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise CliError(f"cannot write {p}: {parent} is not a writable folder")
-
-
-def _write_text(path: str | Path, text: str) -> None:
-    p = Path(path)
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(text)
-    except OSError as e:
-        raise CliError(f"could not write {p}: {e.strerror or e}") from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="Multi-UAV collaborative 3D occupancy prediction "
                                      "(MCOP) on the edge.")
@@ -348,9 +350,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="single-UAV vs collaborative mIoU and CV of a checkpoint")
+    p = sub.add_parser("eval", help="single-UAV vs collaborative mIoU and CV of a checkpoint (or exported graphs)")
     p.add_argument("--data", required=True)
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", help="a checkpoint, evaluated in PyTorch")
+    p.add_argument("--models", help="an exported model folder, evaluated under onnxruntime (no torch)")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
     p.add_argument("--uavs", type=positive_int, help="use the first N UAVs of each frame")
     p.add_argument("--threshold", type=_unit_float, help="DMPG threshold ξ (default: the checkpoint's)")

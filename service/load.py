@@ -90,8 +90,9 @@ class _Client:
         self.path = (p.path.rstrip("/") or "") + "/predict"
         self.local = threading.local()
 
-    def post(self, body: bytes, ctype: str) -> tuple[str, float | None]:
-        """(status: an HTTP code or an error kind, the daemon's own total ms when it answered 200)."""
+    def post(self, body: bytes, ctype: str) -> tuple[str, float | None, str]:
+        """(status: an HTTP code or an error kind, the daemon's own total ms when it answered 200,
+        the start of the answer otherwise)."""
         conn = getattr(self.local, "conn", None)
         if conn is None:
             conn = self.local.conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
@@ -106,13 +107,13 @@ class _Client:
                     server_ms = json.loads(summary_text)["latency_ms"]["total"]
                 except (ValueError, KeyError, TypeError):
                     server_ms = None
-            return str(r.status), server_ms
+            return str(r.status), server_ms, "" if r.status == 200 else data[:300].decode(errors="replace")
         except TimeoutError:
             self._reset()
-            return "timeout", None
+            return "timeout", None, f"no answer within {self.timeout} s"
         except (OSError, http.client.HTTPException) as e:
             self._reset()
-            return type(e).__name__, None
+            return type(e).__name__, None, str(e)
 
     def _reset(self) -> None:
         conn = getattr(self.local, "conn", None)
@@ -129,16 +130,18 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
     body, ctype = predict_form(uav, cfg.response_format, cfg.collaborate)
     client = _Client(cfg)
     lock = threading.Lock()
-    latencies, server, statuses = [], [], Counter()
+    latencies, server, statuses, details = [], [], Counter(), {}
     bar = tqdm(total=cfg.requests, desc="load", unit="req", disable=not progress, leave=False)
     start = time.perf_counter()
     deadline = start + cfg.duration_s
 
     def one(scheduled: float) -> None:
-        status, server_ms = client.post(body, ctype)
+        status, server_ms, detail = client.post(body, ctype)
         done = time.perf_counter()
         with lock:
             statuses[status] += 1
+            if detail:
+                details.setdefault(status, detail)
             if status == "200":
                 latencies.append((done - scheduled) * 1e3)
                 if server_ms is not None:
@@ -190,7 +193,7 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
     return {"url": cfg.url, "mode": "concurrency" if cfg.concurrency is not None else "rate",
             "concurrency": cfg.concurrency, "offered_rate": cfg.rate, "requests_asked": cfg.requests,
             "issued": issued, "not_sent": not_sent, "seconds": elapsed, "throughput_per_s": ok / elapsed,
-            "statuses": dict(sorted(statuses.items())), "errors": sum(v for k, v in statuses.items() if k != "200"),
+            "statuses": dict(sorted(statuses.items())), "first_error_detail": details, "errors": sum(v for k, v in statuses.items() if k != "200"),
             "latency_ms": summary(latencies), "server_total_ms": summary(server), "collaborate": cfg.collaborate}
 
 
@@ -200,6 +203,8 @@ def render_load(r: dict) -> str:
     lines = [f"mcop-edge profile --url {r['url']}: {how}, {r['issued']} of {r['requests_asked']} requests sent"
              f"{skipped} in {r['seconds']:.1f} s, {r['throughput_per_s']:.2f} answered/s",
              "statuses: " + ", ".join(f"{k} × {v}" for k, v in r["statuses"].items())]
+    for status, detail in r["first_error_detail"].items():
+        lines.append(f"  first {status}: {detail}")
     for name, key in (("client latency", "latency_ms"), ("daemon total", "server_total_ms")):
         s = r[key]
         if s.get("n"):

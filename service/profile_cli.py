@@ -76,6 +76,7 @@ def add_parser(sub) -> None:
     p.add_argument("--checkpoint", help="for --compare-torch (default: model.pt in the folder, or the export's)")
     p.add_argument("--json", metavar="OUT", help="write the whole report here")
     p.add_argument("--trace", metavar="OUT", help="write a Chrome-trace JSON of one frame (opens in Perfetto)")
+    p.add_argument("--plot", metavar="OUT.png", help="draw the p50 of every stage, one bar per model folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     load = p.add_argument_group("load mode (--url)")
     load.add_argument("--url", help="a running daemon, e.g. http://127.0.0.1:8101: load its /predict")
@@ -93,12 +94,12 @@ def run(args: argparse.Namespace) -> int:
     from mcop_edge.runtime.manifest import ModelError
     from mcop_edge.runtime.providers import ProviderError
 
-    from .cli import CliError, _check_writable_file, _write_text
+    from .cli_util import CliError, check_writable_file, write_text
     from .profile_input import InputError
 
-    for path in (args.json, args.trace):
+    for path in (args.json, args.trace, args.plot):
         if path:
-            _check_writable_file(path)
+            check_writable_file(path)
     try:
         if args.url:
             if args.models:
@@ -110,10 +111,17 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(e)) from None
     print(text)
     if args.json:
-        _write_text(args.json, json.dumps(report, indent=1) + "\n")
+        write_text(args.json, json.dumps(report, indent=1) + "\n")
         print(f"report: {args.json}", file=sys.stderr)
-    if args.trace and not args.url:
+    if args.url:
+        return 0
+    if args.trace:
         print(f"trace: {args.trace} (open it in https://ui.perfetto.dev)", file=sys.stderr)
+    if args.plot:
+        from .profile_plot import plot
+
+        plot(report, args.plot)
+        print(f"plot: {args.plot}", file=sys.stderr)
     return 0
 
 

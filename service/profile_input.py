@@ -32,7 +32,9 @@ class UavInput:
 
     @property
     def position(self) -> tuple[float, float, float]:
-        return tuple(float(v) for v in self.world_from_ego[:3, 3])
+        """The UAV in the world frame (ENU m): the ego frame's origin lies on the ground below it."""
+        x, y = self.world_from_ego[:2, 3]
+        return float(x), float(y), float(self.world_from_ego[2, 3] + self.altitude)
 
     @property
     def yaw(self) -> float:

@@ -71,8 +71,8 @@ def test_exported_encoder_runs_when_no_query_is_seen(tmp_path):
     """The compacted attention samples an empty set: onnxruntime must still give the reference."""
     import onnxruntime as ort
 
-    from mcop_edge.export.to_onnx import _export_graph
     from mcop_edge.export.graphs import graph_io
+    from mcop_edge.export.to_onnx import _export_graph
 
     model, _ = load_model(BUNDLED)
     model.eval()

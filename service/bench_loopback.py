@@ -1,0 +1,112 @@
+"""The end-to-end latency benchmark of docs/RESULTS.md: one ego daemon and its peers as real
+`mcop-edge serve` processes on loopback, the peers holding their frame of a benchmark scene, and
+`mcop-edge profile --url` load on the ego's `/predict` (upload, decode, graphs, three peers over
+HTTP, response: what a client on the UAV sees).
+
+    python -m mcop_edge.service.bench_loopback --data data/tiny [--models models/zoo/tiny] [--requests 50]
+           [--threads 2] [--providers cpu] [--thread-pool shared|per_session] [--no-spinning] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .demo import daemon_toml, post_form, uav_frame, wait_ready
+from .load import LoadConfig, render_load, run_load
+from .profile_input import benchmark_input
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(a: argparse.Namespace) -> dict:
+    bench = Path(a.data)
+    index = json.loads((bench / "index.json").read_text())
+    scene = a.scene or next(s["name"] for s in index["scenes"] if s["split"] == "val")
+    K = a.peers + 1
+    frames = [uav_frame(bench, scene, 0, k) for k in range(K)]
+    ports = [_free_port() for _ in range(K)]
+    urls = [f"http://127.0.0.1:{p}" for p in ports]
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    procs, logs = [], []
+    extra = [f'thread_pool = "{a.thread_pool}"', f"spinning = {'false' if a.no_spinning else 'true'}",
+             f"providers = {json.dumps(a.providers)}", "frame_tolerance_ms = 1e9"]
+    try:
+        for k, u in enumerate(frames):
+            peers = [x for j, x in enumerate(urls) if j != k] if k == 0 else []
+            cfg = out / f"uav{k + 1}.toml"
+            toml = daemon_toml(k + 1, ports[k], a.models, peers, None, u.cameras, threads=a.threads)
+            head, _, cams = toml.partition("\n[[cameras]]")
+            cfg.write_text(head.rstrip("\n") + "\n" + "\n".join(extra) + "\n\n[[cameras]]" + cams)
+            logs.append((out / f"uav{k + 1}.log").open("w"))
+            procs.append(subprocess.Popen([sys.executable, "-m", "mcop_edge.service.cli", "serve", "--config",
+                                           str(cfg)], stdout=logs[-1], stderr=subprocess.STDOUT,
+                                          env={**os.environ, "OMP_NUM_THREADS": "1"}))
+        wait_ready(urls, 120, procs)
+        t_us = int(time.time() * 1e6)
+        for url, u in zip(urls[1:], frames[1:]):  # the peers' frames, which they answer from
+            status, _, body = post_form(url + "/v1/frame", {"timestamp_us": str(t_us), "pose": u.pose_json},
+                                        [("images", p) for p in u.images])
+            if status != 200:
+                raise RuntimeError(f"{url}/v1/frame answered {status}: {body[:200]!r}")
+        ego = benchmark_input(bench, 1, scene, 0).uavs[0]
+        cfg = LoadConfig(url=urls[0], requests=a.requests, concurrency=a.concurrency, rate=a.rate,
+                         duration_s=a.duration, timeout_s=30.0)
+        for _ in range(a.warmup):  # discarded rounds of the same load
+            run_load(cfg, ego, progress=False)
+        report = run_load(cfg, ego, progress=not a.quiet)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in logs:
+            f.close()
+    return {**report, "scene": scene, "peers": a.peers, "threads": a.threads, "thread_pool": a.thread_pool,
+            "spinning": not a.no_spinning, "providers": a.providers, "models": a.models}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mcop_edge.service.bench_loopback", description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True)
+    p.add_argument("--models", default="models/zoo/tiny")
+    p.add_argument("--scene")
+    p.add_argument("--peers", type=int, default=3)
+    p.add_argument("--requests", type=int, default=50)
+    p.add_argument("--concurrency", type=int)
+    p.add_argument("--rate", type=float)
+    p.add_argument("--duration", type=float, default=120.0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--providers", nargs="+", default=["cpu"])
+    p.add_argument("--thread-pool", default="shared", choices=["shared", "per_session"])
+    p.add_argument("--no-spinning", action="store_true")
+    p.add_argument("--warmup", type=int, default=1, help="a discarded round of the same load first (default 1)")
+    p.add_argument("--out", default="/tmp/mcop-bench-loopback", help="daemon configs and logs")
+    p.add_argument("--json")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    if a.concurrency is None and a.rate is None:
+        a.concurrency = 1
+    report = run(a)
+    print(render_load(report))
+    if a.json:
+        Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

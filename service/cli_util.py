@@ -1,0 +1,33 @@
+"""What every `mcop-edge` subcommand shares: the user-error type (printed as `mcop-edge <cmd>:
+error: <message>`, exit 2) and output-file checks. A module of its own, so that handlers in other
+modules raise the very class `cli.main` catches (also when the CLI runs as `python -m`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+class CliError(Exception):
+    """A user error: printed as `mcop-edge <cmd>: error: <message>`, exit code 2."""
+
+
+def check_writable_file(path: str | Path) -> None:
+    """Refuse early a file that could not be written later (missing parents are created then)."""
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"{p} is a folder; give a file name")
+    parent = p.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise CliError(f"cannot write {p}: {parent} is not a writable folder")
+
+
+def write_text(path: str | Path, text: str) -> None:
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+    except OSError as e:
+        raise CliError(f"could not write {p}: {e.strerror or e}") from None

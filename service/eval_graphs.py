@@ -1,0 +1,74 @@
+"""`mcop-edge eval --models DIR`: the exported graphs on a benchmark split under onnxruntime (no
+torch): single-UAV and collaborative mIoU through the same in-process chain the export verifies
+(`runtime.pipeline.predict_swarm`). It reads the benchmark's files directly, as the demo does."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mcop_edge.runtime.engine import Engine, EngineOptions
+from mcop_edge.runtime.metrics import OccupancyMetrics
+from mcop_edge.runtime.pipeline import predict_swarm
+
+from .profile_input import InputError
+
+
+def _frames(root: Path, split: str, max_frames: int | None) -> list[tuple[str, int, int]]:
+    try:
+        index = json.loads((root / "index.json").read_text())
+        keys = [(s["name"], f, s["uavs"]) for s in index["scenes"] if s["split"] == split for f in range(s["frames"])]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{root} is not a benchmark folder of `mcop-edge synth` ({e})") from None
+    if not keys:
+        raise InputError(f"{root} has no {split} frames")
+    return keys[:max_frames] if max_frames else keys
+
+
+def _load(root: Path, scene: str, frame: int, uavs: int) -> dict:
+    out: dict[str, list] = {k: [] for k in ("images", "e2p", "world_from_ego", "altitude", "semantics", "mask_camera",
+                                            "mask_swarm")}
+    for k in range(uavs):
+        udir = root / "scenes" / scene / f"frame_{frame:03d}" / f"uav_{k}"
+        meta = json.loads((udir / "meta.json").read_text())
+        imgs = []
+        for c in meta["cameras"]:
+            img = cv2.imread(str(udir / c["image"]), cv2.IMREAD_COLOR)
+            if img is None:
+                raise InputError(f"cannot read {udir / c['image']}")
+            imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        out["images"].append(np.stack(imgs))
+        out["e2p"].append(np.array([c["ego_to_pixel"] for c in meta["cameras"]], dtype=np.float32))
+        out["world_from_ego"].append(np.array(meta["world_from_ego"]))
+        out["altitude"].append(float(meta["altitude"]))
+        with np.load(udir / "labels.npz") as z:
+            for key in ("semantics", "mask_camera", "mask_swarm"):
+                out[key].append(z[key])
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int | None = None,
+                    providers: tuple[str, ...] = ("cpu",), progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    engine = Engine(models, EngineOptions(providers=providers))
+    root = Path(data)
+    keys = _frames(root, split, max_frames)
+    alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
+    start = time.perf_counter()
+    for scene, frame, uavs in tqdm(keys, desc="eval", unit="frame", disable=not progress):
+        f = _load(root, scene, frame, uavs)
+        args = (engine, f["images"], f["e2p"], f["world_from_ego"], f["altitude"])
+        alone = predict_swarm(*args, collaborate=False, outputs=("labels",))
+        together = predict_swarm(*args, collaborate=True, outputs=("labels",))
+        for k in range(uavs):
+            alone_cam.update(alone[k]["labels"], f["semantics"][k], f["mask_camera"][k])
+            alone_swarm.update(alone[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
+            collab.update(together[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
+    return {"models": models, "split": split, "frames": len(keys), "providers": engine.providers,
+            "single_in_mask_camera": alone_cam.summary(), "single_in_mask_swarm": alone_swarm.summary(),
+            "collaborative_in_mask_swarm": collab.summary(), "seconds": round(time.perf_counter() - start, 1)}
