@@ -90,9 +90,9 @@ class _Client:
         self.path = (p.path.rstrip("/") or "") + "/predict"
         self.local = threading.local()
 
-    def post(self, body: bytes, ctype: str) -> tuple[str, float | None, str]:
-        """(status: an HTTP code or an error kind, the daemon's own total ms when it answered 200,
-        the start of the answer otherwise)."""
+    def post(self, body: bytes, ctype: str) -> tuple[str, dict | None, str]:
+        """(status: an HTTP code or an error kind, the daemon's summary when it answered 200 (its
+        latency_ms per stage, its peers' answers), the start of the answer otherwise)."""
         conn = getattr(self.local, "conn", None)
         if conn is None:
             conn = self.local.conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
@@ -100,14 +100,14 @@ class _Client:
             conn.request("POST", self.path, body=body, headers={"Content-Type": ctype})
             r = conn.getresponse()
             data = r.read()
-            server_ms = None
+            server = None
             if r.status == 200:
                 summary_text = r.getheader("X-MCOP-Summary") or data.decode(errors="replace")
                 try:
-                    server_ms = json.loads(summary_text)["latency_ms"]["total"]
-                except (ValueError, KeyError, TypeError):
-                    server_ms = None
-            return str(r.status), server_ms, "" if r.status == 200 else data[:300].decode(errors="replace")
+                    server = json.loads(summary_text)
+                except ValueError:
+                    server = None
+            return str(r.status), server, "" if r.status == 200 else data[:300].decode(errors="replace")
         except TimeoutError:
             self._reset()
             return "timeout", None, f"no answer within {self.timeout} s"
@@ -130,13 +130,14 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
     body, ctype = predict_form(uav, cfg.response_format, cfg.collaborate)
     client = _Client(cfg)
     lock = threading.Lock()
-    latencies, server, statuses, details = [], [], Counter(), {}
+    latencies, statuses, details, peers = [], Counter(), {}, Counter()
+    server: dict[str, list[float]] = {}
     bar = tqdm(total=cfg.requests, desc="load", unit="req", disable=not progress, leave=False)
     start = time.perf_counter()
     deadline = start + cfg.duration_s
 
     def one(scheduled: float) -> None:
-        status, server_ms, detail = client.post(body, ctype)
+        status, answer, detail = client.post(body, ctype)
         done = time.perf_counter()
         with lock:
             statuses[status] += 1
@@ -144,8 +145,10 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
                 details.setdefault(status, detail)
             if status == "200":
                 latencies.append((done - scheduled) * 1e3)
-                if server_ms is not None:
-                    server.append(server_ms)
+                if isinstance(answer, dict):
+                    for stage, ms in (answer.get("latency_ms") or {}).items():
+                        server.setdefault(stage, []).append(float(ms))
+                    peers.update(str(p.get("status")) for p in answer.get("peers", []))
             bar.update(1)
 
     issued = not_sent = 0
@@ -193,8 +196,11 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
     return {"url": cfg.url, "mode": "concurrency" if cfg.concurrency is not None else "rate",
             "concurrency": cfg.concurrency, "offered_rate": cfg.rate, "requests_asked": cfg.requests,
             "issued": issued, "not_sent": not_sent, "seconds": elapsed, "throughput_per_s": ok / elapsed,
-            "statuses": dict(sorted(statuses.items())), "first_error_detail": details, "errors": sum(v for k, v in statuses.items() if k != "200"),
-            "latency_ms": summary(latencies), "server_total_ms": summary(server), "collaborate": cfg.collaborate}
+            "statuses": dict(sorted(statuses.items())), "first_error_detail": details,
+            "errors": sum(v for k, v in statuses.items() if k != "200"),
+            "latency_ms": summary(latencies), "server_total_ms": summary(server.get("total", [])),
+            "server_stages_ms": {k: summary(v) for k, v in server.items()}, "peer_answers": dict(peers),
+            "collaborate": cfg.collaborate}
 
 
 def render_load(r: dict) -> str:
@@ -205,6 +211,11 @@ def render_load(r: dict) -> str:
              "statuses: " + ", ".join(f"{k} × {v}" for k, v in r["statuses"].items())]
     for status, detail in r["first_error_detail"].items():
         lines.append(f"  first {status}: {detail}")
+    if r["peer_answers"]:
+        lines.append("peer answers: " + ", ".join(f"{k} × {v}" for k, v in sorted(r["peer_answers"].items())))
+    stages = r.get("server_stages_ms", {})
+    if stages:
+        lines.append("daemon p50 per stage: " + ", ".join(f"{k} {v['p50']:.1f} ms" for k, v in stages.items()))
     for name, key in (("client latency", "latency_ms"), ("daemon total", "server_total_ms")):
         s = r[key]
         if s.get("n"):
