@@ -41,6 +41,9 @@ from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.manifest import GRAPH_NAMES, MANIFEST_FILE, MANIFEST_FORMAT, parse_manifest
 
 OPSETS = range(17, 21)  # 17: LayerNormalization; 20 is what torch's exporters know best
+# graphs a provider runs faster in the reference form than in the runtime form (docs/EXPORT.md):
+# OpenVINO computes the head's Softplus natively (fusion 21 ms vs 27 ms on 2 cores)
+REFERENCE_FOR = {"OpenVINOExecutionProvider": ("fusion",)}
 
 
 @dataclass(frozen=True)
@@ -92,12 +95,24 @@ def export(cfg: ExportConfig, log=print) -> dict:
             _export_graph(shaped, name, io[name], tmp / f"{name}.onnx", cfg.opset)
             if cfg.simplify:
                 _simplify(tmp / f"{name}.onnx")
+        variants = {} if cfg.precision != "fp32" else REFERENCE_FOR
+        for provider, names in variants.items():
+            for name in names:
+                _export_graph(model, name, io[name], tmp / _variant_file(name, provider), cfg.opset)
         log(f"exported {', '.join(GRAPH_NAMES)} (opset {cfg.opset}) in {time.perf_counter() - start:.1f} s")
         structure = {name: verify.check_graph(tmp / f"{name}.onnx") for name in GRAPH_NAMES}
-        manifest = _manifest(meta, io, tmp, "fp32")
+        for provider, names in variants.items():
+            for name in names:
+                structure[_variant_file(name, provider)] = verify.check_graph(tmp / _variant_file(name, provider))
+        manifest = _manifest(meta, io, tmp, "fp32", variants)
         (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=1))
         parity = _parity(model, Engine(tmp, EngineOptions(warmup=False)), val, cfg)
         fails = verify.parity_failures(parity["worst_stage"], parity.get("worst_chain"))
+        for provider in variants:  # the provider's graphs, checked on the CPU provider
+            p = _parity(model, Engine(tmp, EngineOptions(warmup=False, graphs_for=provider)), val, cfg)
+            parity.setdefault("provider_graphs", {})[provider] = {k: p[k] for k in ("worst_stage", "worst_chain")
+                                                                 if k in p}
+            fails += [f"{provider}: {f}" for f in verify.parity_failures(p["worst_stage"], p.get("worst_chain"))]
         if fails:
             raise verify.ExportError("parity failed: " + "; ".join(fails) + f"\n{json.dumps(parity, indent=1)}")
         reduced = None
@@ -123,6 +138,13 @@ def export(cfg: ExportConfig, log=print) -> dict:
             Engine(tmp, EngineOptions(warmup=False))  # loads, sha256 and I/O match the manifest
         for name in GRAPH_NAMES:
             (tmp / f"{name}.onnx").replace(out / f"{name}.onnx")
+        for provider, names in REFERENCE_FOR.items():  # an earlier export's variants go, or are replaced
+            for name in names:
+                file = _variant_file(name, provider)
+                if (tmp / file).is_file():
+                    (tmp / file).replace(out / file)
+                else:
+                    (out / file).unlink(missing_ok=True)
         (tmp / MANIFEST_FILE).replace(out / MANIFEST_FILE)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -182,24 +204,38 @@ def _metadata(model: MCOP, cfg: ExportConfig, val: SynthDataset | None) -> dict:
     }
 
 
-def _manifest(meta: dict, io: dict, folder: Path, precision: str) -> dict:
-    """The manifest for the graphs now in `folder`: sizes, sha256, I/O; metadata_props written into each."""
-    graphs = {}
-    for name in GRAPH_NAMES:
-        path = folder / f"{name}.onnx"
-        m = onnx.load(str(path))
-        props = {"mcop_edge.graph": name, "mcop_edge.precision": precision,
-                 **{f"mcop_edge.{k}": v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}}
-        del m.metadata_props[:]
-        for k, v in props.items():
-            m.metadata_props.add(key=k, value=v)
-        m.producer_name, m.producer_version = "mcop-edge", mcop_edge.__version__
-        onnx.save(m, str(path))  # self-contained: these graphs are far below protobuf's 2 GB
-        data = path.read_bytes()
-        inputs, outputs = io[name]
-        graphs[name] = {"file": path.name, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-                        "inputs": [t.to_dict() for t in inputs], "outputs": [t.to_dict() for t in outputs]}
-    return {**meta, "precision": precision, "graphs": graphs}
+def _variant_file(name: str, provider: str) -> str:
+    """fusion.openvino.onnx for OpenVINOExecutionProvider's fusion graph."""
+    return f"{name}.{provider.removesuffix('ExecutionProvider').lower()}.onnx"
+
+
+def _manifest(meta: dict, io: dict, folder: Path, precision: str, variants: dict | None = None) -> dict:
+    """The manifest for the graphs now in `folder` (and the providers' `variants`): sizes, sha256,
+    I/O; metadata_props written into each."""
+    graphs = {name: _graph_entry(meta, io, folder / f"{name}.onnx", name, precision) for name in GRAPH_NAMES}
+    provider_graphs = {provider: {name: _graph_entry(meta, io, folder / _variant_file(name, provider), name,
+                                                     precision) for name in names}
+                       for provider, names in (variants or {}).items()}
+    out = {**meta, "precision": precision, "graphs": graphs}
+    if provider_graphs:
+        out["provider_graphs"] = provider_graphs
+    return out
+
+
+def _graph_entry(meta: dict, io: dict, path: Path, name: str, precision: str) -> dict:
+    """Stamp metadata_props into the graph at `path`; its manifest entry (file, sha256, bytes, I/O)."""
+    m = onnx.load(str(path))
+    props = {"mcop_edge.graph": name, "mcop_edge.precision": precision,
+             **{f"mcop_edge.{k}": v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()}}
+    del m.metadata_props[:]
+    for k, v in props.items():
+        m.metadata_props.add(key=k, value=v)
+    m.producer_name, m.producer_version = "mcop-edge", mcop_edge.__version__
+    onnx.save(m, str(path))  # self-contained: these graphs are far below protobuf's 2 GB
+    data = path.read_bytes()
+    inputs, outputs = io[name]
+    return {"file": path.name, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+            "inputs": [t.to_dict() for t in inputs], "outputs": [t.to_dict() for t in outputs]}
 
 
 def _parity(model: MCOP, engine: Engine, val: SynthDataset | None, cfg: ExportConfig) -> dict:
@@ -244,6 +280,11 @@ def summary(manifest: dict, out: str) -> str:
                      f"identical alone {100 * wc['alone_label_agreement']:.3f} %, with peers "
                      f"{100 * wc['collaborative_label_agreement']:.3f} %, transmitted cells "
                      f"{100 * wc['cells_agreement']:.3f} %")
+    for provider, p in manifest["parity"].get("provider_graphs", {}).items():
+        files = ", ".join(g["file"] for g in manifest["provider_graphs"][provider].values())
+        w = p["worst_stage"]
+        lines.append(f"{provider}: {files} (reference form), fusion logits rel err {w['logits_rel_err']:.1e}, "
+                     f"labels identical {100 * w['label_agreement']:.3f} %")
     if "precision_check" in manifest:
         pc = manifest["precision_check"]
         lines.append(f"{manifest['precision']}: mIoU alone {pc['miou_alone_fp32']:.2f} → {pc['miou_alone']:.2f}, "

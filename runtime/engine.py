@@ -14,7 +14,7 @@ import numpy as np
 import onnxruntime as ort
 
 from .manifest import GRAPH_NAMES, GraphSpec, Manifest, ModelError, TensorSpec, read_manifest
-from .providers import ProviderError, SessionSettings, session_options
+from .providers import CPU, ProviderError, SessionSettings, canonical, session_options
 
 _ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32", "tensor(float16)": "float16"}
 
@@ -29,6 +29,7 @@ class EngineOptions:
     warmup: bool = True  # run each graph once on load, so the first request is not the slowest
     check_sha256: bool = True
     profile_prefix: str | None = None  # onnxruntime's per-node profiler (Chrome trace) under this prefix
+    graphs_for: str | None = None  # load the graphs shaped for this provider (default: the first of `providers`)
 
     @property
     def session(self) -> SessionSettings:
@@ -47,7 +48,9 @@ class Engine:
             raise ModelError(str(e)) from None
         self.load_seconds: dict[str, float] = {}  # session creation per graph (the cold start)
         self.load_started: dict[str, float] = {}  # time.perf_counter() when each session began (trace alignment)
-        self.sessions = {name: self._load(name, self.manifest.graphs[name]) for name in GRAPH_NAMES}
+        shaped_for = options.graphs_for or (canonical(options.providers[0]) if options.providers else CPU)
+        self.files = {name: self.manifest.graph_for(name, shaped_for).file for name in GRAPH_NAMES}
+        self.sessions = {name: self._load(name, self.manifest.graph_for(name, shaped_for)) for name in GRAPH_NAMES}
         self.providers = self.sessions["encoder"].get_providers()  # what onnxruntime actually uses
         if options.warmup:
             self.warmup()

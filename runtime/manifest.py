@@ -6,7 +6,7 @@ The exporter writes it (export/to_onnx.py); the engine reads and checks it (runt
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .bev_warp import BevGeometry
@@ -72,10 +72,16 @@ class Manifest:
     quality: QualityParams
     graphs: dict[str, GraphSpec]
     raw: dict  # the whole file, parity report included
+    # graphs shaped for one execution provider (same inputs, outputs and function), by provider
+    provider_graphs: dict[str, dict[str, GraphSpec]] = field(default_factory=dict)
 
     @property
     def num_cameras(self) -> int:
         return len(self.camera_names)
+
+    def graph_for(self, name: str, provider: str) -> GraphSpec:
+        """The graph `name` to run on `provider`: its own form if the export wrote one."""
+        return self.provider_graphs.get(provider, {}).get(name, self.graphs[name])
 
 
 def read_manifest(model_dir: str | Path) -> Manifest:
@@ -99,12 +105,18 @@ def parse_manifest(raw: dict, source: str = MANIFEST_FILE) -> Manifest:
         raise ModelError(f"{source}: format {raw.get('format')!r}; this version reads {MANIFEST_FORMAT}")
     try:
         g, b, cams, q = raw["grid"], raw["bev"], raw["cameras"], raw["quality"]
-        graphs = {}
-        for name in GRAPH_NAMES:
-            spec = raw["graphs"][name]
-            graphs[name] = GraphSpec(file=str(spec["file"]), sha256=str(spec["sha256"]), bytes=int(spec["bytes"]),
-                                     inputs=tuple(_tensor(t, f"graphs.{name}.inputs") for t in spec["inputs"]),
-                                     outputs=tuple(_tensor(t, f"graphs.{name}.outputs") for t in spec["outputs"]))
+        graphs = {name: _graph(raw["graphs"][name], f"graphs.{name}") for name in GRAPH_NAMES}
+        provider_graphs = {}
+        for provider, specs in raw.get("provider_graphs", {}).items():
+            provider_graphs[str(provider)] = {name: _graph(spec, f"provider_graphs.{provider}.{name}")
+                                              for name, spec in specs.items()}
+            unknown = set(specs) - set(GRAPH_NAMES)
+            if unknown:
+                raise ModelError(f"{source}: provider_graphs.{provider} has unknown graphs {sorted(unknown)}")
+            for name, spec in provider_graphs[str(provider)].items():
+                if (spec.inputs, spec.outputs) != (graphs[name].inputs, graphs[name].outputs):
+                    raise ModelError(f"{source}: provider_graphs.{provider}.{name} differs from graphs.{name} "
+                                     "in its inputs or outputs")
         m = Manifest(preset=str(raw["preset"]), fingerprint=str(raw["model_fingerprint"]),
                      precision=str(raw["precision"]),
                      grid=EgoGrid(tuple(int(v) for v in g["shape"]), tuple(float(v) for v in g["voxel_size"])),
@@ -114,7 +126,7 @@ def parse_manifest(raw: dict, source: str = MANIFEST_FILE) -> Manifest:
                      class_names=tuple(str(c["name"]) for c in raw["classes"]),
                      quality=QualityParams(float(q["alpha"]), float(q["beta"]), float(q["epsilon"]),
                                            float(q["threshold"]), str(q["mode"])),
-                     graphs=graphs, raw=raw)
+                     graphs=graphs, raw=raw, provider_graphs=provider_graphs)
     except KeyError as e:
         raise ModelError(f"{source}: missing field {e}") from None
     except (TypeError, ValueError, IndexError) as e:
@@ -122,6 +134,12 @@ def parse_manifest(raw: dict, source: str = MANIFEST_FILE) -> Manifest:
     if not m.camera_names:
         raise ModelError(f"{source}: no cameras")
     return m
+
+
+def _graph(spec: dict, where: str) -> GraphSpec:
+    return GraphSpec(file=str(spec["file"]), sha256=str(spec["sha256"]), bytes=int(spec["bytes"]),
+                     inputs=tuple(_tensor(t, f"{where}.inputs") for t in spec["inputs"]),
+                     outputs=tuple(_tensor(t, f"{where}.outputs") for t in spec["outputs"]))
 
 
 def _tensor(t: dict, where: str) -> TensorSpec:

@@ -274,8 +274,9 @@ def _operator_profiles(run: ModelRun, options: EngineOptions, cfg: ProfileConfig
     out = {}
     with tempfile.TemporaryDirectory(prefix="mcop-profile-") as tmp:
         out |= _profiled(run, options, cfg.op_runs, f"{tmp}/run-")
-        if any(p != CPU for p in run.engine.providers[:1]):
-            cpu = EngineOptions(providers=(CPU,), intra_op_threads=options.intra_op_threads, warmup=False)
+        if any(p != CPU for p in run.engine.providers[:1]):  # the same graphs, on the CPU provider
+            cpu = EngineOptions(providers=(CPU,), intra_op_threads=options.intra_op_threads, warmup=False,
+                                graphs_for=run.engine.providers[0])
             out["_flops"] = _profiled(run, cpu, 1, f"{tmp}/cpu-")
         else:
             out["_flops"] = dict(out)

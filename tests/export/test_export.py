@@ -233,7 +233,7 @@ def test_script_exports_and_prints_the_report(checkpoint, tmp_path):
     assert "parity (worst of 2 inputs)" in r.stdout and "mcop-edge serve --models" in r.stdout
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["export"]["opset"] == 17 and sorted(p.name for p in (tmp_path / "m").iterdir()) == [
-        "encoder.onnx", "fusion.onnx", "manifest.json", "mask.onnx"]
+        "encoder.onnx", "fusion.onnx", "fusion.openvino.onnx", "manifest.json", "mask.onnx"]
 
 
 def test_int8_export_quantizes_convolutions_with_standard_qdq(checkpoint, val_bench, tmp_path):
@@ -248,3 +248,47 @@ def test_int8_export_quantizes_convolutions_with_standard_qdq(checkpoint, val_be
     assert check["runs_on_cpu"] and 0.0 <= check["miou_alone"] <= 100.0 and check["label_agreement_with_fp32"] > 0.5
     engine = Engine(out)  # loads and matches its manifest
     assert engine.manifest.precision == "int8"
+    assert "provider_graphs" not in manifest and not (out / "fusion.openvino.onnx").exists()  # fp32 only
+
+
+def test_openvino_gets_the_reference_fusion_graph_checked_like_the_others(exported, tmp_path):
+    out, manifest = exported
+    spec = manifest["provider_graphs"]["OpenVINOExecutionProvider"]["fusion"]
+    assert spec["file"] == "fusion.openvino.onnx" and (out / spec["file"]).is_file()
+    assert spec["inputs"] == manifest["graphs"]["fusion"]["inputs"]
+    worst = manifest["parity"]["provider_graphs"]["OpenVINOExecutionProvider"]["worst_stage"]
+    assert worst["logits_rel_err"] < 1e-4 and worst["label_agreement"] >= 0.999
+    cpu = Engine(out, EngineOptions(warmup=False))
+    ov_form = Engine(out, EngineOptions(warmup=False, graphs_for="OpenVINOExecutionProvider"))
+    assert cpu.files["fusion"] == "fusion.onnx" and ov_form.files["fusion"] == "fusion.openvino.onnx"
+    rng = np.random.default_rng(0)
+    occ = rng.standard_normal((64, 4, 32, 32)).astype(np.float32)
+    received, cells = rng.standard_normal((8, 32, 32)).astype(np.float32), rng.random((32, 32)) < 0.5
+    a = cpu.fuse(occ, received * cells, cells, ("logits",))["logits"]
+    b = ov_form.fuse(occ, received * cells, cells, ("logits",))["logits"]
+    assert verify.rel_err(b, a) < 1e-5
+    m = _copy(out, tmp_path / "bad")  # a provider's graph must stand in for the graph exactly
+    raw = json.loads((m / "manifest.json").read_text())
+    raw["provider_graphs"]["OpenVINOExecutionProvider"]["fusion"]["inputs"] = raw["graphs"]["mask"]["inputs"]
+    (m / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(ModelError, match="differs from graphs.fusion in its inputs or outputs"):
+        Engine(m)
+    raw["provider_graphs"] = {"OpenVINOExecutionProvider": {"decoder": manifest["graphs"]["fusion"]}}
+    (m / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(ModelError, match="unknown graphs"):
+        Engine(m)
+
+
+def test_openvino_provider_matches_the_cpu_provider_in_f32():
+    pytest.importorskip("onnxruntime_ep_openvino")
+    cpu = Engine(BUNDLED, EngineOptions(warmup=False))
+    ov = Engine(BUNDLED, EngineOptions(providers=("openvino",), warmup=False))
+    assert ov.providers[0] == "OpenVINOExecutionProvider" and ov.files["fusion"] == "fusion.openvino.onnx"
+    rig = np.array([[[152.5, 0, 127.5, 0], [0, 152.5, 63.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]], np.float32)
+    rig = rig @ np.array([[1, 0, 0, 0], [0, 0, -1, 55.0], [0, 1, 0, 0], [0, 0, 0, 1]], np.float32)  # looking ahead
+    images = np.random.default_rng(1).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
+    a, b = cpu.encode(images, rig), ov.encode(images, rig)
+    assert verify.rel_err(b["occ_feat"], a["occ_feat"]) < 1e-4
+    fa = cpu.fuse(a["occ_feat"], np.zeros((8, 32, 32), np.float32), np.zeros((32, 32), bool), ("labels", "logits"))
+    fb = ov.fuse(a["occ_feat"], np.zeros((8, 32, 32), np.float32), np.zeros((32, 32), bool), ("labels", "logits"))
+    assert verify.rel_err(fb["logits"], fa["logits"]) < 1e-4 and (fa["labels"] == fb["labels"]).mean() > 0.999
