@@ -44,8 +44,8 @@ def _label(stage: str) -> str:
 
 def _model(m: dict, report: dict) -> list[str]:
     lines = [f"model {m['folder']}  {m['precision']}  fingerprint {m['fingerprint'][:8]}…  providers "
-             f"{', '.join(m['providers'])}  cold start {m['cold_start_s']:.2f} s  RSS {m['rss_after_load_mib']:,.0f}"
-             f" MiB after load, {m['rss_after_runs_mib']:,.0f} MiB after the runs",
+             f"{', '.join(m['providers'])}  cold start {m['cold_start_s']:.2f} s  process RSS "
+             f"{m['rss_after_load_mib']:,.0f} MiB after loading it, {m['rss_after_runs_mib']:,.0f} MiB after the runs",
              f"{'stage (ms)':<12}" + "".join(f"{c:>9}" for c in COLUMNS) + f"{'mean ± std':>18}"]
     for r in ROWS:
         s = m["stages_ms"][r]
