@@ -175,12 +175,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def _eval_graphs(args: argparse.Namespace) -> dict:
     from mcop_edge.runtime.manifest import ModelError
+    from mcop_edge.runtime.providers import share_thread_pool
     from mcop_edge.service.eval_graphs import evaluate_graphs
     from mcop_edge.service.profile_input import InputError
 
     for flag in ("uavs", "threshold", "select"):
         if getattr(args, flag) is not None:
             raise CliError(f"--{flag} applies to --checkpoint only (the graphs' ξ and selection are fixed at export)")
+    share_thread_pool(0)  # the three graphs on one pool (docs/RESULTS.md, "Thread pools")
     try:
         return evaluate_graphs(args.models, args.data, args.split, args.max_frames, progress=not args.quiet)
     except (ModelError, InputError, ValueError) as e:

@@ -1,0 +1,35 @@
+"""`mcop-edge eval --models`: the exported graphs under onnxruntime score what the checkpoint scores
+in PyTorch on the same frames, and the two modes refuse each other's flags."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from .test_daemon import MODELS
+
+CLI = [sys.executable, "-m", "mcop_edge.service.cli", "eval"]
+KEYS = ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm")
+
+
+def test_graphs_score_what_the_checkpoint_scores(val_bench, tmp_path):
+    runs = {}
+    for mode, source in (("graphs", ["--models", MODELS]), ("torch", ["--checkpoint", str(Path(MODELS) / "model.pt")])):
+        out = tmp_path / f"{mode}.json"
+        r = subprocess.run(CLI + ["--data", val_bench["out"], *source, "--max-frames", "1", "--json", str(out),
+                                  "--quiet"], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        assert "with peers" in r.stdout or "collaborative_in_mask_swarm" in r.stdout
+        runs[mode] = json.loads(out.read_text())
+    assert runs["graphs"]["frames"] == runs["torch"]["frames"] == 1
+    for key in KEYS:
+        a, b = runs["graphs"][key]["miou"], runs["torch"][key]["miou"]
+        assert abs(a - b) < 1e-3, (key, a, b)
+
+
+def test_modes_refuse_each_others_flags(val_bench):
+    for args, message in ((["--models", MODELS, "--checkpoint", "x.pt"], "give --checkpoint"),
+                          ([], "give --checkpoint"),
+                          (["--models", MODELS, "--threshold", "0.5"], "--threshold applies to --checkpoint only")):
+        r = subprocess.run(CLI + ["--data", val_bench["out"], *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and message in r.stderr, r.stderr
