@@ -224,7 +224,7 @@ def run_profile(cfg: ProfileConfig, progress: bool = True) -> dict:
                 time.sleep(TORCH_GAP_S)
                 run.time_torch(arrays, record=i >= cfg.warmup)
                 time.sleep(TORCH_GAP_S)
-    rate = matmul_gflops(cfg.threads or physical_cores())
+    rate = matmul_gflops(cfg.threads)  # 0: the default count, as the graphs (and the shared pool) have
     models = [_report(run, engine_options, rate, cfg) for run in runs]
     if cfg.trace:
         _write_trace(runs[0], engine_options, cfg.trace)

@@ -86,6 +86,14 @@ def test_synthetic_frame_needs_no_benchmark(tmp_path):
     assert r["thread_pool"] == "per_session"
 
 
+def test_defaults_need_no_flags_but_a_bounded_run():
+    """Default threads (0) with the shared pool, a synthetic frame, no peers, png responses."""
+    r = subprocess.run(CLI + ["--runs", "1", "--warmup", "0", "--op-runs", "1", "--peers", "0", "--format", "png",
+                              "--camera-size", "1280x720", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "one shared pool" in r.stdout and "end to end" in r.stdout
+
+
 def test_flops_agree_with_torch_flop_counter(tmp_path):
     """The fusion graph's dense FLOPs from onnxruntime's node shapes = PyTorch's count of MCOP.fuse."""
     import torch
