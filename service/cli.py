@@ -229,7 +229,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from mcop_edge.runtime.manifest import ModelError
-    from mcop_edge.runtime.providers import ProviderError, share_thread_pool
+    from mcop_edge.runtime.providers import ProviderError, physical_cores, share_thread_pool
     from mcop_edge.service.app import Daemon, create_app
     from mcop_edge.service.config import ConfigError, load_config
 
@@ -246,8 +246,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         daemon.load()
     except (ConfigError, ModelError, ProviderError, ValueError) as e:
         raise CliError(str(e)) from None
+    threads = cfg.threads or physical_cores()
+    pool = "one shared pool" if cfg.thread_pool == "shared" else "a pool per graph"
     print(f"mcop-edge serve: UAV {cfg.uav_id} on http://{cfg.host}:{cfg.port} (model {cfg.models}, "
-          f"{len(cfg.peers)} peer(s), pose from {cfg.mavlink or 'requests'})", flush=True)
+          f"{len(cfg.peers)} peer(s), pose from {cfg.mavlink or 'requests'}; {daemon.engine.providers[0]}, "
+          f"{threads} thread(s), {pool})", flush=True)
     uvicorn.run(create_app(cfg, daemon), host=cfg.host, port=cfg.port, log_level=args.log_level)
     return 0
 
