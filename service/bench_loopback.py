@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from .demo import daemon_toml, post_form, uav_frame, wait_ready
+from .demo import daemon_toml, post_form, stop_processes, uav_frame, wait_ready
 from .load import LoadConfig, render_load, run_load
 from .profile_input import benchmark_input
 
@@ -67,15 +67,7 @@ def run(a: argparse.Namespace) -> dict:
             run_load(cfg, ego, progress=False)
         report = run_load(cfg, ego, progress=not a.quiet)
     finally:
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for f in logs:
-            f.close()
+        stop_processes(procs, logs)
     return {**report, "scene": scene, "peers": a.peers, "threads": a.threads, "thread_pool": a.thread_pool,
             "spinning": not a.no_spinning, "providers": a.providers, "models": a.models}
 

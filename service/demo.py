@@ -128,6 +128,21 @@ def wait_ready(urls: list[str], timeout: float, procs: list[subprocess.Popen]) -
         raise DemoError(f"not ready after {timeout:.0f} s: {pending} ({[get(u + '/readyz')[1] for u in pending]})")
 
 
+def stop_processes(procs: list[subprocess.Popen], logs: list) -> None:
+    """SIGTERM (uvicorn and sim-autopilot both stop cleanly on it), then kill what has not stopped
+    within 10 s; close the log files."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    for f in logs:
+        f.close()
+
+
 # ---- the demo ---------------------------------------------------------------------------------
 def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", uavs: int | None = None,
              frames: int = 3, scene: str | None = None, base_port: int = 8101, mavlink_port: int = 14551,
@@ -176,16 +191,7 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
         wait_ready(urls, 120.0, procs)
         result = _play(bench, scene, frames, K, urls, outdir, log)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)  # uvicorn and sim-autopilot both stop cleanly on it
-        for p in procs:
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for f in logs:
-            f.close()
+        stop_processes(procs, logs)
     log(f"stopped {len(procs)} processes")
     return result
 

@@ -175,3 +175,15 @@ def test_load_mode_stops_at_its_bounds(val_bench, tmp_path):
             LoadConfig(url=url)
     finally:
         stop(proc)
+
+
+def test_loopback_benchmark_gets_every_peer_answer(val_bench, tmp_path):
+    out = tmp_path / "loop.json"
+    r = subprocess.run([sys.executable, "-m", "mcop_edge.service.bench_loopback", "--data", val_bench["out"],
+                        "--peers", "1", "--requests", "2", "--warmup", "0", "--threads", "1", "--out",
+                        str(tmp_path / "run"), "--json", str(out), "--quiet"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(out.read_text())
+    assert report["statuses"] == {"200": 2} and report["peer_answers"] == {"ok": 2}
+    assert {"encode_and_mask", "peers", "fuse", "total"} <= set(report["server_stages_ms"])
