@@ -254,6 +254,13 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
     app = FastAPI(title="mcop-edge", version=mcop_edge.__version__, lifespan=lifespan,
                   description="One UAV of a swarm: 3D semantic occupancy from its cameras, with its peers' help.")
     app.state.daemon = daemon
+    for add in (_error_handlers, _status_routes, _frame_routes, _collab_routes):
+        add(app, cfg, daemon)
+    return app
+
+
+def _error_handlers(app: FastAPI, cfg: ServeConfig, daemon: Daemon) -> None:
+    """Every error is JSON {"error", "detail"}: 4xx for the client's, 500 only for a bug."""
 
     @app.exception_handler(ApiError)
     async def api_error(request: Request, e: ApiError):
@@ -272,45 +279,9 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
     async def bug(request: Request, e: Exception):
         return JSONResponse({"error": "internal error", "detail": f"{type(e).__name__}: {e}"}, status_code=500)
 
-    async def form_parts(request: Request) -> tuple[list[bytes], dict[str, str]]:
-        limit = int(cfg.max_upload_mb * 1e6)
-        length = request.headers.get("content-length")
-        # an absurd body is refused before reading it (the client may see the connection close);
-        # a merely oversized image is read up to the limit and answered with a proper 413 below
-        if length and length.isdigit() and int(length) > 8 * limit + MAX_REQUEST_BYTES:
-            raise ApiError(413, "upload too large", f"{int(length):,} bytes; the limit is {cfg.max_upload_mb} MB "
-                                                    "per image")
-        if not request.headers.get("content-type", "").startswith("multipart/form-data"):
-            raise ApiError(415, "expected multipart/form-data", "send images as `-F images=@cam0.jpg`")
-        try:
-            form = await request.form(max_files=16, max_fields=32, max_part_size=limit + 1)
-        except Exception as e:  # starlette's multipart errors
-            raise ApiError(413 if "size" in str(e).lower() else 400, "bad multipart body", str(e)) from None
-        images, fields = [], {}
-        for key, value in form.multi_items():
-            if key == "images":
-                if isinstance(value, str):
-                    raise ApiError(400, "bad image", "`images` must be files")
-                data = await value.read(limit + 1)  # never more than the limit in memory
-                if len(data) > limit:
-                    raise ApiError(413, "upload too large", f"an image of {len(data):,} bytes; limit {limit:,}")
-                images.append(data)
-            elif isinstance(value, str):
-                fields[key] = value
-        if not images:
-            raise ApiError(400, "no images", "send one `images` file per camera")
-        return images, fields
 
-    def time_of(fields: dict) -> int:
-        text = fields.get("timestamp_us")
-        if text is None:
-            return int(time.time() * 1e6)
-        if not text.isdigit() or int(text) >= 2**63:
-            raise ApiError(400, "bad timestamp_us", f"must be microseconds since the epoch, got {text!r}")
-        return int(text)
-
-    def ok(path: str) -> None:
-        daemon.metrics.inc("mcop_requests_total", endpoint=path, status=200)
+def _status_routes(app: FastAPI, cfg: ServeConfig, daemon: Daemon) -> None:
+    """/healthz, /readyz, /v1/info, /metrics."""
 
     @app.get("/healthz")
     def healthz():
@@ -348,18 +319,22 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
             daemon.metrics.set("mcop_pose_age_seconds", float("nan") if age is None else age)
         return PlainTextResponse(daemon.metrics.render(), media_type="text/plain; version=0.0.4")
 
+
+def _frame_routes(app: FastAPI, cfg: ServeConfig, daemon: Daemon) -> None:
+    """/v1/frame (encode and keep for the peers) and /predict (encode, ask the peers, fuse, answer)."""
+
     @app.post("/v1/frame")
     async def frame(request: Request):
-        images, fields = await form_parts(request)
+        images, fields = await form_parts(request, cfg)
         f, ms = await run_in_threadpool(daemon.encode, images, fields.get("pose"), time_of(fields))
-        ok("/v1/frame")
+        _ok(daemon, "/v1/frame")
         return {"uav_id": cfg.uav_id, "timestamp_us": f.time_us, "support_cells": int(f.state.support.sum()),
                 "request_cells": int(f.state.request.sum()), "latency_ms": {k: round(v, 1) for k, v in ms.items()}}
 
     @app.post("/predict")
     async def predict(request: Request):
         t_start = time.perf_counter()
-        images, fields = await form_parts(request)
+        images, fields = await form_parts(request, cfg)
         fmt = fields.get("format", "json")
         if fmt not in FORMATS:
             raise ApiError(400, "bad format", f"format must be json, npz or png, got {fmt!r}")
@@ -370,16 +345,15 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
             t0 = time.perf_counter()
             received, mask, report, nbytes = await run_in_threadpool(daemon.gather, f)
             ms["peers"] = (time.perf_counter() - t0) * 1e3
-        else:
-            received = np.zeros((man.bev_channels, *man.bev.shape), np.float32)
-            mask, report, nbytes = np.zeros(man.bev.shape, bool), [], 0
+        else:  # nothing received: the same fusion graph predicts from the ego's own features
+            (received, mask), report, nbytes = aggregate([], [], (man.bev_channels, *man.bev.shape)), [], 0
         t0 = time.perf_counter()
         out = await run_in_threadpool(daemon.engine.fuse, f.state.occ_feat, received, mask)
         ms["fuse"] = (time.perf_counter() - t0) * 1e3
         ms["total"] = (time.perf_counter() - t_start) * 1e3
         for k in ("fuse", "total"):
             daemon.metrics.observe("mcop_stage_seconds", ms[k] / 1e3, stage=k)
-        ok("/predict")
+        _ok(daemon, "/predict")
         labels, conf = out["labels"], out["confidence"]
         summary = {"uav_id": cfg.uav_id, "timestamp_us": f.time_us, "collaborate": collaborate, "peers": report,
                    "bytes_received": nbytes, "received_cells": int(mask.sum()),
@@ -387,6 +361,10 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
         body, media = prediction_body(fmt, summary, labels, conf, mask, f.state.request, f.state.support)
         headers = {} if fmt == "json" else {"X-MCOP-Summary": json.dumps(summary)}
         return Response(body, media_type=media, headers=headers)
+
+
+def _collab_routes(app: FastAPI, cfg: ServeConfig, daemon: Daemon) -> None:
+    """/v1/collab/request: a peer's request message → this UAV's blob."""
 
     @app.post("/v1/collab/request")
     async def collab_request(request: Request):
@@ -398,9 +376,52 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
         if not verify(cfg.swarm_key, body, request.headers.get(HMAC_HEADER)):
             raise ApiError(401, "bad swarm key", f"missing or wrong {HMAC_HEADER}")
         blob = await run_in_threadpool(daemon.answer, body)
-        ok("/v1/collab/request")
+        _ok(daemon, "/v1/collab/request")
         if blob is None:
             return Response(status_code=204)
         return Response(blob, media_type=BLOB_TYPE, headers=sign(cfg.swarm_key, blob))
 
-    return app
+
+async def form_parts(request: Request, cfg: ServeConfig) -> tuple[list[bytes], dict[str, str]]:
+    """The multipart upload: image files (each at most `max_upload_mb`) and text fields."""
+    limit = int(cfg.max_upload_mb * 1e6)
+    length = request.headers.get("content-length")
+    # an absurd body is refused before reading it (the client may see the connection close);
+    # a merely oversized image is read up to the limit and answered with a proper 413 below
+    if length and length.isdigit() and int(length) > 8 * limit + MAX_REQUEST_BYTES:
+        raise ApiError(413, "upload too large", f"{int(length):,} bytes; the limit is {cfg.max_upload_mb} MB "
+                                                "per image")
+    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
+        raise ApiError(415, "expected multipart/form-data", "send images as `-F images=@cam0.jpg`")
+    try:
+        form = await request.form(max_files=16, max_fields=32, max_part_size=limit + 1)
+    except Exception as e:  # starlette's multipart errors
+        raise ApiError(413 if "size" in str(e).lower() else 400, "bad multipart body", str(e)) from None
+    images, fields = [], {}
+    for key, value in form.multi_items():
+        if key == "images":
+            if isinstance(value, str):
+                raise ApiError(400, "bad image", "`images` must be files")
+            data = await value.read(limit + 1)  # never more than the limit in memory
+            if len(data) > limit:
+                raise ApiError(413, "upload too large", f"an image of {len(data):,} bytes; limit {limit:,}")
+            images.append(data)
+        elif isinstance(value, str):
+            fields[key] = value
+    if not images:
+        raise ApiError(400, "no images", "send one `images` file per camera")
+    return images, fields
+
+
+def _ok(daemon: Daemon, path: str) -> None:
+    daemon.metrics.inc("mcop_requests_total", endpoint=path, status=200)
+
+
+def time_of(fields: dict) -> int:
+    """`timestamp_us` of the form, or now."""
+    text = fields.get("timestamp_us")
+    if text is None:
+        return int(time.time() * 1e6)
+    if not text.isdigit() or int(text) >= 2**63:
+        raise ApiError(400, "bad timestamp_us", f"must be microseconds since the epoch, got {text!r}")
+    return int(text)

@@ -289,14 +289,7 @@ def _stats(root: Path, json_path: str | None) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=PROG, description="Multi-UAV collaborative 3D occupancy prediction "
-                                     "(MCOP) on the edge.")
-    from mcop_edge import __version__
-
-    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_synth(sub) -> None:
     p = sub.add_parser("synth", help="generate the synthetic multi-UAV occupancy benchmark",
                        description="Generate procedural towns seen by a UAV swarm: ray-cast images, Occ3D-style "
                                    "labels and visibility masks, calibrations and poses (docs/DATASET.md).")
@@ -317,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)
 
+
+def _add_view(sub) -> None:
     p = sub.add_parser("view", help="render a contact sheet PNG of one benchmark frame",
                        description="Write a PNG with each UAV's images beside top-down maps of its labels, "
                                    "mask_camera and mask_swarm.")
@@ -329,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="with --stats: also write them as JSON")
     p.set_defaults(func=cmd_view)
 
+
+def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
                        description="Train the MCOP network: AdamW (peak lr: tiny 1e-3, paper 2e-4) with a cosine "
                                    "schedule, augmentation, checkpoints (OUT/last.pt each epoch, OUT/model.pt at "
@@ -355,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 
+
+def _add_eval(sub) -> None:
     p = sub.add_parser("eval", help="single-UAV vs collaborative mIoU and CV of a checkpoint (or exported graphs)")
     p.add_argument("--data", required=True)
     p.add_argument("--checkpoint", help="a checkpoint, evaluated in PyTorch")
@@ -370,6 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 
+
+def _add_export(sub) -> None:
     from mcop_edge.export.options import DESCRIPTION, add_arguments
 
     p = sub.add_parser("export", help="split a checkpoint into encoder/mask/fusion ONNX graphs + manifest",
@@ -377,6 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(p)
     p.set_defaults(func=cmd_export)
 
+
+def _add_sim_autopilot(sub) -> None:
     p = sub.add_parser("sim-autopilot", help="a simulated MAVLink 2 autopilot flying a trajectory",
                        description="Send HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED and GLOBAL_POSITION_INT of a "
                                    "simulated flight; honours MAV_CMD_SET_MESSAGE_INTERVAL.")
@@ -399,6 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until killed)")
     p.set_defaults(func=cmd_sim_autopilot)
 
+
+def _add_serve(sub) -> None:
     p = sub.add_parser("serve", help="the UAV daemon: onnxruntime, MAVLink pose, peer exchange, HTTP API",
                        description="Serve /predict, /v1/frame and /v1/collab/request for one UAV. Every setting can "
                                    "also come from --config FILE.toml or an MCOP_EDGE_<SETTING> environment "
@@ -424,10 +429,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="warning", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_serve)
 
+
+def _add_profile(sub) -> None:
     from . import profile_cli
 
     profile_cli.add_parser(sub)
 
+
+def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="K daemons + K simulated autopilots on loopback playing a benchmark scene",
                        description="Start one `serve` and one `sim-autopilot` process per UAV, play frames of a "
                                    "benchmark scene through /v1/frame and /predict, print single vs collaborative "
@@ -442,6 +451,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink-port", type=positive_int, default=14551, help="first daemon's MAVLink UDP port")
     p.add_argument("--json", metavar="FILE")
     p.set_defaults(func=cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="Multi-UAV collaborative 3D occupancy prediction "
+                                     "(MCOP) on the edge.")
+    from mcop_edge import __version__
+
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_synth, _add_view, _add_train, _add_eval, _add_export, _add_sim_autopilot, _add_serve,
+                _add_profile, _add_demo):  # one function per command adds its flags
+        add(sub)
     return parser
 
 

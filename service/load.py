@@ -151,45 +151,10 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
                     peers.update(str(p.get("status")) for p in answer.get("peers", []))
             bar.update(1)
 
-    issued = not_sent = 0
     if cfg.concurrency is not None:
-        counter = iter(range(cfg.requests))
-        counter_lock = threading.Lock()
-
-        def worker() -> None:
-            nonlocal issued
-            while time.perf_counter() < deadline:
-                with counter_lock:
-                    if next(counter, None) is None:
-                        return
-                    issued += 1
-                one(time.perf_counter())
-
-        threads = [threading.Thread(target=worker, daemon=True) for _ in range(cfg.concurrency)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(cfg.duration_s + cfg.timeout_s + 5)
+        issued, not_sent = _closed_loop(cfg, one, deadline), 0
     else:
-        in_flight = threading.BoundedSemaphore(cfg.max_in_flight)
-        with ThreadPoolExecutor(max_workers=cfg.max_in_flight) as pool:
-            for i in range(cfg.requests):
-                scheduled = start + i / cfg.rate
-                if scheduled >= deadline:
-                    break
-                time.sleep(max(0.0, scheduled - time.perf_counter()))
-                if not in_flight.acquire(blocking=False):
-                    not_sent += 1
-                    continue
-                issued += 1
-
-                def task(s=scheduled):
-                    try:
-                        one(s)
-                    finally:
-                        in_flight.release()
-
-                pool.submit(task)
+        issued, not_sent = _open_loop(cfg, one, start, deadline)
     elapsed = time.perf_counter() - start
     bar.close()
     ok = statuses.get("200", 0)
@@ -201,6 +166,56 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
             "latency_ms": summary(latencies), "server_total_ms": summary(server.get("total", [])),
             "server_stages_ms": {k: summary(v) for k, v in server.items()}, "peer_answers": dict(peers),
             "collaborate": cfg.collaborate}
+
+
+def _closed_loop(cfg: LoadConfig, one, deadline: float) -> int:
+    """`cfg.concurrency` clients, each sending its next request when its last one answered; the
+    number of requests sent."""
+    counter = iter(range(cfg.requests))
+    lock = threading.Lock()
+    issued = 0
+
+    def worker() -> None:
+        nonlocal issued
+        while time.perf_counter() < deadline:
+            with lock:
+                if next(counter, None) is None:
+                    return
+                issued += 1
+            one(time.perf_counter())
+
+    threads = [threading.Thread(target=worker, daemon=True) for _ in range(cfg.concurrency)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(cfg.duration_s + cfg.timeout_s + 5)
+    return issued
+
+
+def _open_loop(cfg: LoadConfig, one, start: float, deadline: float) -> tuple[int, int]:
+    """Requests on a fixed schedule of `cfg.rate` per second; (sent, not sent because
+    `max_in_flight` were outstanding)."""
+    issued = not_sent = 0
+    in_flight = threading.BoundedSemaphore(cfg.max_in_flight)
+
+    def task(scheduled: float) -> None:
+        try:
+            one(scheduled)
+        finally:
+            in_flight.release()
+
+    with ThreadPoolExecutor(max_workers=cfg.max_in_flight) as pool:
+        for i in range(cfg.requests):
+            scheduled = start + i / cfg.rate
+            if scheduled >= deadline:
+                break
+            time.sleep(max(0.0, scheduled - time.perf_counter()))
+            if not in_flight.acquire(blocking=False):
+                not_sent += 1
+                continue
+            issued += 1
+            pool.submit(task, scheduled)
+    return issued, not_sent
 
 
 def render_load(r: dict) -> str:
