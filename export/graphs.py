@@ -1,4 +1,4 @@
-"""The three deployable graphs as torch modules with the inputs and outputs of DESIGN.md §4: one UAV,
+"""The three deployable graphs as torch modules with the inputs and outputs of docs/ARCHITECTURE.md §4: one UAV,
 no batch axis, uint8 images in, uint8 labels out. Each wraps one stage of `MCOP`, so the exported
 graph is the very code the training forward composes.
 """

@@ -1,5 +1,5 @@
 """Split a trained MCOP checkpoint at the AAR boundary into encoder.onnx, mask.onnx and fusion.onnx,
-write manifest.json (DESIGN.md §4), and prove the graphs compute what PyTorch computes.
+write manifest.json (docs/ARCHITECTURE.md §4), and prove the graphs compute what PyTorch computes.
 
     python export/to_onnx.py --checkpoint models/zoo/tiny/model.pt --out models/zoo/tiny/ --data data/tiny
 

@@ -1,4 +1,4 @@
-"""Size on the wire of one MBEV blob (DESIGN.md §5), the communication volume (CV) of a transmission.
+"""Size on the wire of one MBEV blob (docs/ARCHITECTURE.md §5), the communication volume (CV) of a transmission.
 
 Layout (little-endian; runtime/codec.py writes exactly these bytes and docs/PROTOCOL.md specifies
 them): a 32-byte header — magic "MBEV" (4), version (1), value dtype (1), cell encoding

@@ -1,4 +1,4 @@
-"""The seven occupancy classes of DESIGN.md §2: ids, names and display colours."""
+"""The seven occupancy classes of docs/ARCHITECTURE.md §2: ids, names and display colours."""
 
 from __future__ import annotations
 

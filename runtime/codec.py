@@ -1,4 +1,4 @@
-"""The wire format of collaboration (DESIGN.md §5, specified byte by byte in docs/PROTOCOL.md):
+"""The wire format of collaboration (docs/ARCHITECTURE.md §5, specified byte by byte in docs/PROTOCOL.md):
 the MBEV blob a peer sends (its selected BEV cells in the receiver's grid) and the MREQ request
 message an ego sends to ask for them. Little-endian throughout; CRC32 (zlib) of everything before it.
 

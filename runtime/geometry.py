@@ -1,6 +1,6 @@
 """Pure geometry: rotations, rigid transforms, camera mounts and the `ego_to_pixel` projection.
 
-Frames (DESIGN.md §2): world ENU; ego = UAV ground projection, x along heading (yaw only), y left,
+Frames (docs/ARCHITECTURE.md §2): world ENU; ego = UAV ground projection, x along heading (yaw only), y left,
 z up; body FLU (x forward, y left, z up); camera OpenCV optical (x right, y down, z forward).
 Pixel centres sit at integer pixel coordinates (OpenCV convention).
 """

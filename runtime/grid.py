@@ -1,4 +1,4 @@
-"""The ego grid of DESIGN.md §2: a UAV-centred box, x along heading, y left, z up, indexed [X, Y, Z]."""
+"""The ego grid of docs/ARCHITECTURE.md §2: a UAV-centred box, x along heading, y left, z up, indexed [X, Y, Z]."""
 
 from __future__ import annotations
 

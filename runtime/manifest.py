@@ -1,4 +1,4 @@
-"""`manifest.json`, the contract between an exported model folder and the runtime (DESIGN.md §4):
+"""`manifest.json`, the contract between an exported model folder and the runtime (docs/ARCHITECTURE.md §4):
 the three graphs with their inputs and outputs, the grids, classes, cameras and DMPG parameters.
 The exporter writes it (export/to_onnx.py); the engine reads and checks it (runtime/engine.py).
 """

@@ -1,6 +1,6 @@
 """Occupancy metrics (numpy): confusion matrix over frames, per-class IoU, mIoU and geometric IoU.
 
-Conventions (Occ3D, DESIGN.md §2): voxels outside the evaluation mask are ignored; mIoU averages the
+Conventions (Occ3D, docs/ARCHITECTURE.md §2): voxels outside the evaluation mask are ignored; mIoU averages the
 IoU of ids 0–5 (free excluded); a class absent from both prediction and ground truth has IoU NaN and
 is left out of the mean; geometric IoU scores occupied (any id but free) against free.
 """

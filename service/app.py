@@ -1,4 +1,4 @@
-"""The FastAPI app of `mcop-edge serve` (DESIGN.md §6), created by `create_app(cfg)`: the model is
+"""The FastAPI app of `mcop-edge serve` (docs/ARCHITECTURE.md §6), created by `create_app(cfg)`: the model is
 loaded and the MAVLink reader started in the lifespan; every error is a JSON `{"error", "detail"}`
 with a 4xx (5xx only for a bug), and the daemon keeps serving.
 """

@@ -1,6 +1,6 @@
 """Multi-scale deformable attention (Deformable DETR), built on 4-D `grid_sample` only.
 
-`ms_deform_attn` keeps the de-facto signature of Deformable DETR / mmcv (DESIGN.md §4), so a fused
+`ms_deform_attn` keeps the de-facto signature of Deformable DETR / mmcv (docs/ARCHITECTURE.md §4), so a fused
 kernel can replace it; this version exports to standard ONNX (GridSample on 4-D input, bilinear,
 zeros padding, align_corners=False: onnxruntime's fast path) and runs on TensorRT and OpenVINO.
 """

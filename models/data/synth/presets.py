@@ -1,4 +1,4 @@
-"""Benchmark presets (DESIGN.md §3): image size, ego grid, world voxel size and swarm defaults."""
+"""Benchmark presets (docs/ARCHITECTURE.md §3): image size, ego grid, world voxel size and swarm defaults."""
 
 from __future__ import annotations
 

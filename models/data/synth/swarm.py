@@ -1,6 +1,6 @@
 """The swarm: camera rigs, UAV placement around a focus point, and per-frame poses.
 
-Every pose is exact and recorded; calibration per camera follows DESIGN.md §2 (`cam_from_ego`,
+Every pose is exact and recorded; calibration per camera follows docs/ARCHITECTURE.md §2 (`cam_from_ego`,
 `K`, `ego_to_pixel`), built with the pure functions of `runtime.geometry`.
 """
 
