@@ -158,7 +158,7 @@ class FastOccupancyHead(nn.Module):
         return torch.cat(outs, 2)
 
 
-def runtime_form(model: MCOP, head_chunks: int = HEAD_CHUNKS) -> MCOP:
+def runtime_form(model: MCOP) -> MCOP:
     """A copy of `model` (eval mode) whose hot modules are the forms above; `model` is untouched."""
     fast = copy.deepcopy(model).eval()
     W, H = fast.cfg.image_size
@@ -166,7 +166,7 @@ def runtime_form(model: MCOP, head_chunks: int = HEAD_CHUNKS) -> MCOP:
     for layer in fast.safe.layers:
         layer.image_attn = FastVoxelImageAttention(layer.image_attn, shapes)
         layer.voxel_attn = FastCrossVoxelAttention(layer.voxel_attn)
-    fast.head = FastOccupancyHead(fast.head, head_chunks)
+    fast.head = FastOccupancyHead(fast.head)
     return fast
 
 

@@ -49,8 +49,9 @@ class Engine:
         self.load_seconds: dict[str, float] = {}  # session creation per graph (the cold start)
         self.load_started: dict[str, float] = {}  # time.perf_counter() when each session began (trace alignment)
         shaped_for = options.graphs_for or (canonical(options.providers[0]) if options.providers else CPU)
-        self.files = {name: self.manifest.graph_for(name, shaped_for).file for name in GRAPH_NAMES}
-        self.sessions = {name: self._load(name, self.manifest.graph_for(name, shaped_for)) for name in GRAPH_NAMES}
+        specs = {name: self.manifest.graph_for(name, shaped_for) for name in GRAPH_NAMES}
+        self.files = {name: spec.file for name, spec in specs.items()}
+        self.sessions = {name: self._load(name, spec) for name, spec in specs.items()}
         self.providers = self.sessions["encoder"].get_providers()  # what onnxruntime actually uses
         if options.warmup:
             self.warmup()

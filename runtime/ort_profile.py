@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from .providers import CPU, SessionSettings, session_options
+
 DENSE_CONV = {"Conv", "FusedConv", "NhwcConv", "QLinearConv", "ConvInteger", "NhwcFusedConv"}
 DENSE_TRANSPOSED = {"ConvTranspose"}
 DENSE_MATMUL = {"MatMul", "FusedMatMul", "Gemm", "FusedGemm", "MatMulInteger", "QGemm", "QLinearMatMul",
@@ -67,10 +69,7 @@ def node_flops(r: NodeRecord) -> tuple[float, float]:
         return 2.0 * math.prod(r.inputs[0]) * math.prod(r.inputs[1][1:]), 0.0
     if r.op in DENSE_MATMUL and len(r.inputs) >= 2 and r.outputs and len(r.outputs[0]) >= 2:
         o, a = r.outputs[0], r.inputs[0]
-        rows = math.prod(o[:-1])  # M and the batch dims
-        k = math.prod(a) / max(rows, 1) if len(a) >= 2 else a[0]
-        if len(a) > 2 and math.prod(a[:-2]) != math.prod(o[:-2]):  # A broadcast over B's batch
-            k = math.prod(a[-2:]) / o[-2]
+        k = a[0] if len(a) == 1 else math.prod(a[-2:]) / o[-2]  # A's last two dims are M and K, in either order
         return 2.0 * math.prod(o) * k, 0.0
     if r.op == "GridSample":
         return 0.0, 8.0 * out
@@ -153,8 +152,6 @@ def matmul_model(opset: int = 17) -> bytes:
 def matmul_gflops(threads: int, size: int = 1024, seconds: float = 1.0) -> float:
     """This machine's fp32 matrix-multiply rate (GFLOP/s, best of repeated size³ products) through
     onnxruntime's CPU provider with `threads` intra-op threads."""
-    from .providers import CPU, SessionSettings, session_options
-
     so, providers = session_options((CPU,), SessionSettings(intra_op_threads=threads))
     session = ort.InferenceSession(matmul_model(), so, providers=providers)
     rng = np.random.default_rng(0)

@@ -70,17 +70,6 @@ def canonical(name: str) -> str:
                         f"{ort.get_available_providers()}")
 
 
-def available() -> list[str]:
-    """The providers this installation can run (OpenVINO only when its plugin loads)."""
-    names = list(ort.get_available_providers())
-    try:
-        _openvino_devices()
-        names.insert(0, OPENVINO)
-    except ProviderError:
-        pass
-    return names
-
-
 def session_options(providers: tuple[str, ...], settings: SessionSettings) -> tuple[ort.SessionOptions, list | None]:
     """(SessionOptions, the `providers` argument of InferenceSession) for `providers` in order of
     preference; the CPU provider always comes last, for what the others cannot run."""
@@ -139,11 +128,6 @@ def _openvino_devices() -> list:
     if not devices:
         raise ProviderError("the OpenVINO plugin loaded but offers no CPU device")
     return devices[:1]
-
-
-def threads_in_use(settings: SessionSettings) -> int:
-    """The intra-op thread count a session gets: the shared pool's, the setting, or onnxruntime's default."""
-    return shared_thread_pool() or settings.intra_op_threads or physical_cores()
 
 
 def physical_cores() -> int:

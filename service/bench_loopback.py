@@ -20,7 +20,7 @@ from pathlib import Path
 
 from .demo import daemon_toml, post_form, stop_processes, uav_frame, wait_ready
 from .load import LoadConfig, render_load, run_load
-from .profile_input import benchmark_input
+from .profile_input import benchmark_input, first_val_scene, read_index
 
 
 def _free_port() -> int:
@@ -31,8 +31,7 @@ def _free_port() -> int:
 
 def run(a: argparse.Namespace) -> dict:
     bench = Path(a.data)
-    index = json.loads((bench / "index.json").read_text())
-    scene = a.scene or next(s["name"] for s in index["scenes"] if s["split"] == "val")
+    scene = a.scene or first_val_scene(read_index(bench))
     K = a.peers + 1
     frames = [uav_frame(bench, scene, 0, k) for k in range(K)]
     ports = [_free_port() for _ in range(K)]

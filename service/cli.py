@@ -12,30 +12,11 @@ import os
 import sys
 from pathlib import Path
 
-from .cli_util import CliError
+from .cli_util import CliError, _int_at_least, non_negative_int, positive_int
 from .cli_util import check_writable_file as _check_writable_file
 from .cli_util import write_text as _write_text
 
 PROG = "mcop-edge"
-
-
-def _int_at_least(minimum: int, what: str):
-    """An argparse type: an integer >= `minimum`, else an error naming `what` it must be."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < minimum:
-            raise argparse.ArgumentTypeError(f"must be a {what} integer, got {text!r}")
-        return value
-
-    return parse
-
-
-positive_int = _int_at_least(1, "positive")
-non_negative_int = _int_at_least(0, "non-negative")
 
 
 def _need_extra(module: str, extra: str):

@@ -4,6 +4,7 @@ modules raise the very class `cli.main` catches (also when the CLI runs as `pyth
 
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
 
@@ -31,3 +32,22 @@ def write_text(path: str | Path, text: str) -> None:
         p.write_text(text)
     except OSError as e:
         raise CliError(f"could not write {p}: {e.strerror or e}") from None
+
+
+def _int_at_least(minimum: int, what: str):
+    """An argparse type: an integer >= `minimum`, else an error naming `what` it must be."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"must be a {what} integer, got {text!r}")
+        return value
+
+    return parse
+
+
+positive_int = _int_at_least(1, "positive")
+non_negative_int = _int_at_least(0, "non-negative")

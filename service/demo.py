@@ -32,6 +32,8 @@ from mcop_edge.runtime.classes import CLASS_COLORS_RGB, CLASS_NAMES
 from mcop_edge.runtime.metrics import OccupancyMetrics
 from mcop_edge.runtime.topdown import top_down
 
+from .profile_input import first_val_scene
+
 ORIGIN = (47.397742, 8.545594, 488.0)
 
 
@@ -154,7 +156,7 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
     index = json.loads(index_path.read_text())
     scenes = {s["name"]: s for s in index["scenes"]}
     if scene is None:
-        scene = next((s["name"] for s in index["scenes"] if s["split"] == "val"), index["scenes"][0]["name"])
+        scene = first_val_scene(index)
     if scene not in scenes:
         raise DemoError(f"no scene {scene!r} in {bench}")
     K = scenes[scene]["uavs"] if uavs is None else min(uavs, scenes[scene]["uavs"])

@@ -15,15 +15,12 @@ from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.metrics import OccupancyMetrics
 from mcop_edge.runtime.pipeline import predict_swarm
 
-from .profile_input import InputError
+from .profile_input import InputError, read_index
 
 
 def _frames(root: Path, split: str, max_frames: int | None) -> list[tuple[str, int, int]]:
-    try:
-        index = json.loads((root / "index.json").read_text())
-        keys = [(s["name"], f, s["uavs"]) for s in index["scenes"] if s["split"] == split for f in range(s["frames"])]
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise InputError(f"{root} is not a benchmark folder of `mcop-edge synth` ({e})") from None
+    index = read_index(root)
+    keys = [(s["name"], f, s["uavs"]) for s in index["scenes"] if s["split"] == split for f in range(s["frames"])]
     if not keys:
         raise InputError(f"{root} has no {split} frames")
     return keys[:max_frames] if max_frames else keys

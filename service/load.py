@@ -12,7 +12,6 @@ import json
 import threading
 import time
 import urllib.parse
-import uuid
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -69,16 +68,12 @@ def predict_form(uav: UavInput, fmt: str, collaborate: bool) -> tuple[bytes, str
     MAVLink NED/FRD attitude of a level UAV with the frame's heading)."""
     import math
 
+    from .demo import multipart
+
     yaw_ned = math.pi / 2 - uav.yaw  # ENU heading of x → NED yaw
     pose = {"position": list(uav.position), "attitude": {"roll": 0.0, "pitch": 0.0, "yaw": yaw_ned}}
-    boundary = uuid.uuid4().hex
-    parts = [f'--{boundary}\r\nContent-Disposition: form-data; name="{k}"\r\n\r\n{v}\r\n'.encode()
-             for k, v in (("pose", json.dumps(pose)), ("format", fmt), ("collaborate", str(collaborate).lower()))]
-    for i, data in enumerate(uav.jpegs):
-        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="images"; filename="cam{i}.jpg"\r\n'
-                     f"Content-Type: image/jpeg\r\n\r\n".encode() + data + b"\r\n")
-    parts.append(f"--{boundary}--\r\n".encode())
-    return b"".join(parts), f"multipart/form-data; boundary={boundary}"
+    fields = {"pose": json.dumps(pose), "format": fmt, "collaborate": str(collaborate).lower()}
+    return multipart(fields, [("images", data) for data in uav.jpegs])
 
 
 class _Client:

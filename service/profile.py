@@ -95,6 +95,7 @@ class ModelRun:
     samples: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in (*STAGES, "end_to_end")})
     torch: object | None = None
     torch_samples: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in GRAPH_STAGES})
+    last: dict = field(default_factory=dict)  # the arrays of the latest chain
 
     def decode(self, uav: UavInput) -> tuple[np.ndarray, np.ndarray]:
         """The daemon's decode stage: images at the model size [N, H, W, 3] and ego_to_pixel [N, 4, 4]."""
@@ -146,14 +147,15 @@ class ModelRun:
         with clock("fusion"):
             out = self.engine.fuse(enc["occ_feat"], received, mask)
         with clock("response"):
-            body, _ = prediction_body(self.cfg.response_format, {"uav_id": 0, "timestamp_us": ts},
+            prediction_body(self.cfg.response_format, {"uav_id": 0, "timestamp_us": ts},
                                       out["labels"], out["confidence"], mask, m["request"], m["support"])
         t["end_to_end"] = sum(t[s] for s in STAGES)
         if record:
             for k, v in t.items():
                 self.samples[k].append(v)
-        return {"enc": enc, "mask": m, "received": received, "received_mask": mask, "images": images, "e2p": e2p,
-                "message": message, "response_bytes": len(body)}
+        self.last = {"enc": enc, "mask": m, "received": received, "received_mask": mask, "images": images,
+                     "e2p": e2p}
+        return self.last
 
     def time_torch(self, arrays: dict, record: bool) -> None:
         stages = self.torch
@@ -242,8 +244,7 @@ def _report(run: ModelRun, options: EngineOptions, rate: float, cfg: ProfileConf
     stages = {s: summary(v) for s, v in run.samples.items()}
     graph_ms = [sum(run.samples[g][i] for g in GRAPH_STAGES) for i in range(len(run.samples["encoder"]))]
     stages["graphs"] = summary(graph_ms)
-    ops = _operator_profiles(run, options, cfg)
-    flops = ops.pop("_flops")
+    ops, flops = _operator_profiles(run, options, cfg)
     graphs = {}
     for g in GRAPH_STAGES:
         prof: GraphProfile = flops[g]
@@ -268,19 +269,18 @@ def _report(run: ModelRun, options: EngineOptions, rate: float, cfg: ProfileConf
     return report
 
 
-def _operator_profiles(run: ModelRun, options: EngineOptions, cfg: ProfileConfig) -> dict:
-    """Per graph: onnxruntime's profile under the run's providers, and (for FLOPs, which need
-    per-node shapes) under the CPU provider when another one ran the graph."""
-    out = {}
+def _operator_profiles(run: ModelRun, options: EngineOptions,
+                       cfg: ProfileConfig) -> tuple[dict[str, GraphProfile], dict[str, GraphProfile]]:
+    """Per graph: (onnxruntime's profile under the run's providers, the profile that gives the
+    FLOPs). FLOPs need per-node shapes, so when another provider ran the graphs they come from one
+    run of the same graphs on the CPU provider."""
     with tempfile.TemporaryDirectory(prefix="mcop-profile-") as tmp:
-        out |= _profiled(run, options, cfg.op_runs, f"{tmp}/run-")
-        if any(p != CPU for p in run.engine.providers[:1]):  # the same graphs, on the CPU provider
-            cpu = EngineOptions(providers=(CPU,), intra_op_threads=options.intra_op_threads, warmup=False,
-                                graphs_for=run.engine.providers[0])
-            out["_flops"] = _profiled(run, cpu, 1, f"{tmp}/cpu-")
-        else:
-            out["_flops"] = dict(out)
-    return out
+        ops = _profiled(run, options, cfg.op_runs, f"{tmp}/run-")
+        if run.engine.providers[0] == CPU:
+            return ops, ops
+        cpu = EngineOptions(providers=(CPU,), intra_op_threads=options.intra_op_threads, warmup=False,
+                            graphs_for=run.engine.providers[0])
+        return ops, _profiled(run, cpu, 1, f"{tmp}/cpu-")
 
 
 def _profiled(run: ModelRun, options: EngineOptions, runs: int, prefix: str) -> dict[str, GraphProfile]:
@@ -296,10 +296,9 @@ def _profiled(run: ModelRun, options: EngineOptions, runs: int, prefix: str) -> 
 def _transmissions(run: ModelRun, cfg: ProfileConfig) -> dict:
     """Bytes of each peer's blob for the ego's request, fp16 and int8, at the configured budget."""
     man, ego = run.engine.manifest, run.inputs.uavs[0]
-    images, e2p = run.decode(ego)
-    state = encode_uav(run.engine, images, e2p, ego.world_from_ego, ego.altitude)
-    request = codec.Request(0, run.inputs.timestamp_us, ego.position, ego.yaw, b"", state.request, cfg.budget)
-    out = {"threshold": man.quality.threshold, "budget": cfg.budget, "requested_cells": int(state.request.sum())}
+    wanted = run.last["mask"]["request"]  # the ego's request mask in the timed rounds
+    request = codec.Request(0, run.inputs.timestamp_us, ego.position, ego.yaw, b"", wanted, cfg.budget)
+    out = {"threshold": man.quality.threshold, "budget": cfg.budget, "requested_cells": int(wanted.sum())}
     for dtype in codec.DTYPE_CODES:
         sizes = [len(node.answer(p, run.inputs.timestamp_us, request, man, j, dtype))
                  for j, p in enumerate(run.peers, start=1)]

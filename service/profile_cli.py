@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from .cli_util import non_negative_int
+
 DEFAULT_MODELS = "models/zoo/tiny"
 
 
@@ -21,16 +23,6 @@ def _positive(kind):
         return value
 
     return parse
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text!r}")
-    return value
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -51,8 +43,8 @@ def add_parser(sub) -> None:
                                    "--url, load a running daemon's /predict instead.")
     p.add_argument("--models", nargs="+", metavar="DIR", help=f"model folders side by side (default {DEFAULT_MODELS})")
     p.add_argument("--runs", type=_positive(int), default=50, help="timed rounds (default 50)")
-    p.add_argument("--warmup", type=_non_negative_int, default=5, help="untimed rounds first (default 5)")
-    p.add_argument("--threads", type=_non_negative_int, default=0,
+    p.add_argument("--warmup", type=non_negative_int, default=5, help="untimed rounds first (default 5)")
+    p.add_argument("--threads", type=non_negative_int, default=0,
                    help="onnxruntime intra-op threads (default 0: one per physical core)")
     p.add_argument("--providers", nargs="+", default=["cpu"], metavar="EP",
                    help="cpu or openvino (the openvino extra), or onnxruntime's provider names (default cpu)")
@@ -61,10 +53,10 @@ def add_parser(sub) -> None:
     p.add_argument("--thread-pool", default="shared", choices=["shared", "per_session"],
                    help="one onnxruntime pool for all graphs (default, as the daemon) or one per graph")
     p.add_argument("--no-spinning", action="store_true", help="per-session pools: threads sleep after each run")
-    p.add_argument("--peers", type=_non_negative_int, default=3, help="peers answering the ego (default 3)")
+    p.add_argument("--peers", type=non_negative_int, default=3, help="peers answering the ego (default 3)")
     p.add_argument("--data", help="benchmark folder for a real frame (default: a synthetic frame)")
     p.add_argument("--scene", help="benchmark scene (default: the first validation scene)")
-    p.add_argument("--frame", type=_non_negative_int, default=0, help="frame of the scene (default 0)")
+    p.add_argument("--frame", type=non_negative_int, default=0, help="frame of the scene (default 0)")
     p.add_argument("--camera-size", type=_size, metavar="WxH", help="re-encode the images at a camera's native size")
     p.add_argument("--budget", type=_positive(int), help="byte budget of the ego's requests")
     p.add_argument("--value-dtype", default="fp16", choices=["fp16", "int8"], help="of the blobs (default fp16)")

@@ -48,18 +48,28 @@ class SwarmInput:
     timestamp_us: int
 
 
+def read_index(root: str | Path) -> dict:
+    """A benchmark folder's index.json; InputError when it is not one."""
+    try:
+        index = json.loads((Path(root) / "index.json").read_text())
+        index["scenes"][0]["name"]
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as e:
+        raise InputError(f"{root} is not a benchmark folder of `mcop-edge synth` ({e})") from None
+    return index
+
+
+def first_val_scene(index: dict) -> str:
+    """The scene the profile, the load benchmark and the demo play by default."""
+    return next((s["name"] for s in index["scenes"] if s.get("split") == "val"), index["scenes"][0]["name"])
+
+
 def benchmark_input(root: str | Path, uavs: int, scene: str | None = None, frame: int = 0,
                     camera_size: tuple[int, int] | None = None) -> SwarmInput:
     """`uavs` UAVs of one benchmark frame (default: the first validation scene, frame 0)."""
     root = Path(root)
-    try:
-        index = json.loads((root / "index.json").read_text())
-        scenes = {s["name"]: s for s in index["scenes"]}
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise InputError(f"{root} is not a benchmark folder of `mcop-edge synth` ({e})") from None
-    if scene is None:
-        val = [s for s in index["scenes"] if s.get("split") == "val"] or index["scenes"]
-        scene = val[0]["name"]
+    index = read_index(root)
+    scenes = {s["name"]: s for s in index["scenes"]}
+    scene = scene or first_val_scene(index)
     if scene not in scenes:
         raise InputError(f"no scene {scene!r} in {root}")
     if not 0 <= frame < scenes[scene]["frames"]:
