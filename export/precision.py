@@ -21,8 +21,8 @@ import onnx
 
 from mcop_edge.models.data.reader import SynthDataset
 from mcop_edge.runtime.engine import Engine, EngineOptions
-from mcop_edge.runtime.metrics import OccupancyMetrics
-from mcop_edge.runtime.pipeline import encode_uav, predict_swarm, receive
+from mcop_edge.runtime.miou import OccupancyMetrics
+from mcop_edge.runtime.pipeline import encode_swarm, exchange, predict_swarm
 
 QUANTIZED_GRAPHS = ("encoder", "fusion")
 
@@ -54,9 +54,7 @@ def convert(folder: Path, cfg, meta: dict, io: dict, log=print) -> dict:
         reduced = Engine(folder, EngineOptions(warmup=False, check_sha256=False))
     except ValueError as e:
         return {"runs_on_cpu": False, "detail": str(e)}
-    val = SynthDataset(cfg.data, split="val") if cfg.data else None
-    if val is None:
-        return {"runs_on_cpu": True}
+    val = SynthDataset(cfg.data, split="val")  # export() refuses a reduced precision without data
     return {"runs_on_cpu": True, **_accuracy(reference, reduced, val, cfg.eval_frames)}
 
 
@@ -87,12 +85,11 @@ def _calibration_feeds(engine: Engine, ds: SynthDataset, frames: int) -> dict[st
     for scene, frame in ds.keys[::step][:frames]:
         f = ds.load(scene, frame)
         e2p = f.ego_to_pixel.astype(np.float32)
-        states = [encode_uav(engine, f.images[k], e2p[k], f.world_from_ego[k], float(f.altitude[k]))
-                  for k in range(f.num_uavs)]
-        for k, ego in enumerate(states):
+        nodes, frames = encode_swarm(engine, f.images, e2p, f.world_from_ego, f.altitude)
+        for k, (ego, got) in enumerate(zip(frames, exchange(nodes, frames))):
             enc.append({"images": f.images[k], "ego_to_pixel": e2p[k]})
-            received, mask, _ = receive(engine, ego, [s for j, s in enumerate(states) if j != k])
-            fus.append({"occ_feat": ego.occ_feat, "received": received, "received_mask": mask.astype(np.uint8)})
+            fus.append({"occ_feat": ego.state.occ_feat, "received": got.received,
+                        "received_mask": got.mask.astype(np.uint8)})
     return {"encoder": enc, "fusion": fus}
 
 

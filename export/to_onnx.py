@@ -81,6 +81,9 @@ def export(cfg: ExportConfig, log=print) -> dict:
         raise ValueError(f"precision must be fp32, int8 or fp16, got {cfg.precision!r}")
     if cfg.precision == "int8" and not cfg.data:
         raise ValueError("--int8 needs --data: the calibration set and the mIoU check come from the benchmark")
+    if cfg.precision == "fp16" and not cfg.data:
+        raise ValueError("--fp16 needs --data: the fp16 graphs are checked against fp32 on its validation frames "
+                         "(mIoU alone and with peers)")
     start = time.perf_counter()
     model, state = load_model(cfg.checkpoint)
     val = _dataset(cfg.data, "val") if cfg.data else None
@@ -285,8 +288,11 @@ def summary(manifest: dict, out: str) -> str:
         w = p["worst_stage"]
         lines.append(f"{provider}: {files} (reference form), fusion logits rel err {w['logits_rel_err']:.1e}, "
                      f"labels identical {100 * w['label_agreement']:.3f} %")
-    if "precision_check" in manifest:
-        pc = manifest["precision_check"]
+    pc = manifest.get("precision_check")
+    if pc and not pc.get("runs_on_cpu", True):
+        lines.append(f"{manifest['precision']}: not checked, onnxruntime's CPU provider cannot run these graphs "
+                     f"({pc.get('detail', '')[:200]})")
+    elif pc:
         lines.append(f"{manifest['precision']}: mIoU alone {pc['miou_alone_fp32']:.2f} → {pc['miou_alone']:.2f}, "
                      f"with peers {pc['miou_collab_fp32']:.2f} → {pc['miou_collab']:.2f} ({pc['frames']} val frames)")
     lines.append(f"export took {manifest['export']['seconds']} s; wrote {out}")
@@ -312,8 +318,9 @@ def run(a: argparse.Namespace, prog: str) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = add_arguments(argparse.ArgumentParser(prog="to_onnx.py", description=DESCRIPTION))
+def main(argv: list[str] | None = None, prog: str = "to_onnx.py") -> int:
+    """The command line of `python export/to_onnx.py` (and `mcop-edge export`, as `prog`)."""
+    p = add_arguments(argparse.ArgumentParser(prog=prog, description=DESCRIPTION))
     return run(p.parse_args(argv), p.prog)
 
 

@@ -1,1 +1,2 @@
-"""Training side: datasets (synthetic benchmark and real-format loaders) and, later, the network."""
+"""The training side (PyTorch): the MCOP network (network/), the synthetic benchmark and dataset readers
+(data/), losses, training, evaluation and the bundled models (zoo/)."""

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from mcop_edge.runtime.blob_size import blob_bytes
-from mcop_edge.runtime.metrics import OccupancyMetrics
+from mcop_edge.runtime.miou import OccupancyMetrics
 
 from .checkpoint import load_model
 from .data.reader import SynthDataset

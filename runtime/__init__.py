@@ -1,1 +1,2 @@
-"""Drone-side code without torch: geometry, grids, metrics (and later the engine and codec)."""
+"""The drone side without torch: the onnxruntime engine and providers, one UAV node (node.py) and the
+in-process swarm, the blob codec, images, geometry and pose, BEV warp and selection, mIoU."""

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 HEADER_BYTES = 32
 CRC_BYTES = 4
-VALUE_BYTES = {"fp16": 2, "int8": 1}
+VALUE_BYTES = {"fp16": 2, "int8": 1}  # bytes per value of each value type a blob may carry
+VALUE_DTYPES = tuple(VALUE_BYTES)
+EMPTY_BLOB_BYTES = HEADER_BYTES + CRC_BYTES  # an fp16 blob with no cells (int8 adds 4 bytes per channel)
 
 
 def cell_bytes(cells: int, grid_cells: int) -> int:

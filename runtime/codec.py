@@ -15,12 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .blob_size import CRC_BYTES, HEADER_BYTES, VALUE_BYTES, blob_bytes
+from .blob_size import CRC_BYTES, HEADER_BYTES, VALUE_BYTES, VALUE_DTYPES, blob_bytes
 
 BLOB_MAGIC = b"MBEV"
 REQUEST_MAGIC = b"MREQ"
 VERSION = 1
-DTYPE_CODES = {"fp16": 0, "int8": 1}
+DTYPE_CODES = {dtype: code for code, dtype in enumerate(VALUE_DTYPES)}  # fp16 0, int8 1
 BITMAP, INDICES = 0, 1
 MAX_GRID_CELLS = 1 << 20  # default bound on Y·X a decoder accepts (the paper preset has 250² = 62,500)
 MAX_CHANNELS = 4096
@@ -77,7 +77,7 @@ def encode_blob(features: np.ndarray, cells: np.ndarray, sender: int, receiver: 
                 dtype: str = "fp16") -> bytes:
     """features [C, Y, X] (only the `cells` bool [Y, X] are sent) → MBEV bytes."""
     if dtype not in DTYPE_CODES:
-        raise ValueError(f"unknown value dtype {dtype!r}; choose one of {sorted(DTYPE_CODES)}")
+        raise ValueError(f"unknown value dtype {dtype!r}; choose one of {VALUE_DTYPES}")
     cells = np.asarray(cells, dtype=bool)
     if features.ndim != 3 or features.shape[1:] != cells.shape:
         raise ValueError(f"features [C, Y, X] and cells [Y, X] disagree: {list(features.shape)} vs {list(cells.shape)}")

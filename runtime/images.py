@@ -16,23 +16,27 @@ class ImageError(ValueError):
     """Bytes that are not a usable image."""
 
 
+class ImageTooLarge(ImageError):
+    """An image over the byte or pixel limit."""
+
+
 def decode_image(data: bytes, max_bytes: int = MAX_IMAGE_BYTES, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
     """JPEG / PNG bytes → RGB uint8 [H, W, 3]."""
     if not data:
         raise ImageError("empty image")
     if len(data) > max_bytes:
-        raise ImageError(f"image of {len(data):,} bytes exceeds the limit of {max_bytes:,}")
+        raise ImageTooLarge(f"image of {len(data):,} bytes exceeds the limit of {max_bytes:,}")
     head = bytes(data[:8])
     if not (head.startswith(b"\xff\xd8\xff") or head.startswith(b"\x89PNG\r\n\x1a\n")):
         raise ImageError("not a JPEG or PNG image")
     size = _declared_pixels(bytes(data))
     if size is not None and size > max_pixels:
-        raise ImageError(f"image of {size:,} pixels exceeds the limit of {max_pixels:,}")
+        raise ImageTooLarge(f"image of {size:,} pixels exceeds the limit of {max_pixels:,}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ImageError("the image data is corrupt or truncated")
     if img.shape[0] * img.shape[1] > max_pixels:
-        raise ImageError(f"image of {img.shape[1]}×{img.shape[0]} pixels exceeds the limit of {max_pixels:,}")
+        raise ImageTooLarge(f"image of {img.shape[1]}×{img.shape[0]} pixels exceeds the limit of {max_pixels:,}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

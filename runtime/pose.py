@@ -177,7 +177,7 @@ def cam_from_ego(pose: VehiclePose, camera: Camera) -> np.ndarray:
     return G.invert_rigid(pose.world_from_body() @ camera.body_from_camera) @ pose.world_from_ego()
 
 
-def ego_to_pixel(pose: VehiclePose, cameras: list[Camera]) -> np.ndarray:
+def rig_ego_to_pixel(pose: VehiclePose, cameras: list[Camera]) -> np.ndarray:
     """float32 [N, 4, 4] `ego_to_pixel` of each camera (the encoder graph's input)."""
     return np.array([G.ego_to_pixel(c.K, cam_from_ego(pose, c)) for c in cameras], dtype=np.float32)
 

@@ -1,6 +1,9 @@
 """A short time-stamped history of the vehicle's attitude and position, and the pose at an image's
 timestamp interpolated from it (slerp for attitude, linear for position). Attitude and position
-arrive in separate messages at separate rates, so each has its own track. Thread-safe: one
+arrive in separate messages at separate rates, so each has its own track. Past the newest sample
+(an image taken after the last message) the newest sample is held, not extrapolated, for up to
+`hold_s`: the same limit as the pose's staleness in the MAVLink source, one setting
+(`pose_stale_s`). Thread-safe: one
 writer (the MAVLink reader thread), any number of readers.
 
 Also the mapping of the autopilot's `time_boot_ms` to local wall-clock time.
@@ -43,9 +46,9 @@ class BootClock:
 
 
 class PoseBuffer:
-    def __init__(self, horizon_s: float = 5.0, max_extrapolate_s: float = 0.2) -> None:
+    def __init__(self, horizon_s: float = 5.0, hold_s: float = 1.0) -> None:
         self.horizon_s = horizon_s
-        self.max_extrapolate_s = max_extrapolate_s
+        self.hold_s = hold_s  # how far past the newest (or before the oldest) sample that sample is held
         self._lock = threading.Lock()
         self._att_t: list[float] = []
         self._att_q: list[np.ndarray] = []
@@ -70,8 +73,8 @@ class PoseBuffer:
 
     def pose_at(self, t: float) -> VehiclePose:
         with self._lock:
-            q = _interpolate(self._att_t, self._att_q, t, self.max_extrapolate_s, "attitude", slerp)
-            p = _interpolate(self._pos_t, self._pos_p, t, self.max_extrapolate_s, "position",
+            q = _interpolate(self._att_t, self._att_q, t, self.hold_s, "attitude", slerp)
+            p = _interpolate(self._pos_t, self._pos_p, t, self.hold_s, "position",
                              lambda a, b, f: a + f * (b - a))
         return VehiclePose(p, quaternion_to_rotation(q), int(round(t * 1e6)))
 
@@ -85,12 +88,13 @@ def _insert(times: list[float], values: list, t: float, v, horizon: float) -> No
         del times[:cut], values[:cut]
 
 
-def _interpolate(times: list[float], values: list, t: float, extrapolate: float, what: str, mix):
+def _interpolate(times: list[float], values: list, t: float, hold: float, what: str, mix):
     if not times:
         raise PoseUnavailable(f"no {what} received yet")
-    if t > times[-1] + extrapolate:
-        raise PoseUnavailable(f"{what} is {t - times[-1]:.2f} s older than the asked time")
-    if t < times[0] - extrapolate:
+    if t > times[-1] + hold:
+        raise PoseUnavailable(f"the newest {what} is {t - times[-1]:.2f} s older than the asked time "
+                              f"(held for at most {hold} s)")
+    if t < times[0] - hold:
         raise PoseUnavailable(f"asked time is {times[0] - t:.2f} s before the oldest buffered {what}")
     i = bisect.bisect_left(times, t)
     if i == 0:

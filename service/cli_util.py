@@ -1,6 +1,7 @@
-"""What every `mcop-edge` subcommand shares: the user-error type (printed as `mcop-edge <cmd>:
-error: <message>`, exit 2) and output-file checks. A module of its own, so that handlers in other
-modules raise the very class `cli.main` catches (also when the CLI runs as `python -m`)."""
+"""What every `mcop-edge` subcommand shares: the program name, the user-error type (printed as
+`mcop-edge <cmd>: error: <message>`, exit 2), the import of an extra's module, output-file checks
+and integer types. A module of its own, so that handlers in other modules raise the very class
+`cli.main` catches (also when the CLI runs as `python -m`)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,23 @@ import argparse
 import os
 from pathlib import Path
 
+PROG = "mcop-edge"
+
 
 class CliError(Exception):
     """A user error: printed as `mcop-edge <cmd>: error: <message>`, exit code 2."""
+
+
+def need_extra(module: str, extra: str):
+    """Import `module`, or explain which extra provides it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name and e.name.split(".")[0] in ("numba", "torch", "onnx", "onnxslim"):
+            raise CliError(f"this command needs {e.name}: pip install \"mcop-edge[{extra}]\"") from None
+        raise
 
 
 def check_writable_file(path: str | Path) -> None:

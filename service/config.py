@@ -17,24 +17,27 @@ environment variables (`MCOP_EDGE_<FIELD>`), then command-line flags (each later
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mcop_edge.runtime import geometry as G
+from mcop_edge.runtime.blob_size import EMPTY_BLOB_BYTES, VALUE_DTYPES
 from mcop_edge.runtime.pose import Camera
+from mcop_edge.runtime.providers import THREAD_POOLS
+
+from .settings import SettingError, check_choices, from_env, setting, values_of
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # Python 3.10 (Ubuntu 22.04 / JetPack 6 companions)
     import tomli as tomllib
 
-ENV_PREFIX = "MCOP_EDGE_"
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
 
 class ConfigError(ValueError):
@@ -57,6 +60,17 @@ class CameraConfig:
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gimbal: bool = False  # on the gimbal that reports GIMBAL_DEVICE_ATTITUDE_STATUS (then yaw/pitch are unused)
 
+    def __post_init__(self) -> None:
+        if not (0 < self.width < 65536 and 0 < self.height < 65536):
+            raise ConfigError(f"camera {self.name!r}: width and height must be in 1..65535 pixels")
+        if self.K is None and not (self.hfov_deg is not None and 0 < self.hfov_deg < 180):
+            raise ConfigError(f"camera {self.name!r}: give hfov_deg in (0, 180) or K")
+        if self.K is not None:
+            K = np.array(self.K, dtype=np.float64) if all(len(r) == 3 for r in self.K) else np.zeros(0)
+            if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+                raise ConfigError(f"camera {self.name!r}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
+                                  "with positive focal lengths")
+
     def intrinsics(self) -> np.ndarray:
         if self.K is not None:
             return np.array(self.K, dtype=np.float64)
@@ -69,41 +83,62 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class ServeConfig:
-    models: str = "models/zoo/tiny"
-    uav_id: int = 1
-    host: str = "127.0.0.1"
-    port: int = 8101
-    mavlink: str | None = None  # pymavlink URL; without it every request must carry a pose
-    origin: tuple[float, float, float] | None = None  # geodetic world origin (lat°, lon°, alt m)
-    peers: tuple[str, ...] = ()
-    deadline_ms: float = 150.0  # how long /predict waits for all peers together
-    frame_tolerance_ms: float = 1000.0  # a peer answers from its latest frame if this close to the request's time
-    swarm_key: str | None = None  # shared secret: HMAC-SHA256 on collaboration messages
-    value_dtype: str = "fp16"  # of the blobs this UAV sends
-    byte_budget: int | None = None  # asked of peers per blob
-    max_upload_mb: float = 20.0
-    threads: int = 0  # onnxruntime intra-op threads (0: its default)
-    thread_pool: str = "shared"  # shared: one pool for the three graphs; per_session: one pool each
-    spinning: bool = True  # per_session pools: threads spin after a run (onnxruntime's default)
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)  # or "openvino" (the openvino extra)
-    cameras: tuple[CameraConfig, ...] = field(default_factory=lambda: (CameraConfig(),))
+    """Every setting of `mcop-edge serve`; each field is also a flag and an environment variable
+    (service/settings.py)."""
+
+    models: str = setting("models/zoo/tiny", "exported model folder")
+    uav_id: int = setting(1, "this UAV's id (0..65535) in blobs and requests")
+    host: str = setting("127.0.0.1", "bind address")
+    port: int = setting(8101, "HTTP port")
+    mavlink: str | None = setting(None, "pymavlink URL of the autopilot, e.g. udpin:0.0.0.0:14551; without it "
+                                        "every request must carry a pose", metavar="URL")
+    origin: tuple[float, float, float] | None = setting(
+        None, "geodetic world origin lat,lon,alt: the position then comes from GLOBAL_POSITION_INT in its tangent "
+              "plane, else from LOCAL_POSITION_NED", metavar="LAT,LON,ALT")
+    pose_stale_s: float = setting(1.0, "a MAVLink pose older than this is stale (/readyz 503); up to this age a "
+                                       "frame newer than the newest sample uses that sample, held")
+    peers: tuple[str, ...] = setting((), "base URLs of the other UAVs' daemons (comma-separated or repeated)",
+                                     aliases=("--peer",), metavar="URL")
+    deadline_ms: float = setting(150.0, "/predict waits this long for all peers together")
+    frame_tolerance_ms: float = setting(1000.0, "answer a peer from the latest frame if it is this close to the "
+                                                "request's time, else 204")
+    swarm_key: str | None = setting(None, "shared secret: HMAC-SHA256 on collaboration messages", metavar="KEY")
+    value_dtype: str = setting("fp16", "values of the blobs this UAV sends", choices=VALUE_DTYPES)
+    byte_budget: int | None = setting(None, "asked of the peers per blob: they keep their highest-quality cells "
+                                            f"until the blob fits (at least {EMPTY_BLOB_BYTES})", metavar="BYTES")
+    max_upload_mb: float = setting(20.0, "largest image accepted, MB")
+    threads: int = setting(0, "onnxruntime intra-op threads (0: one per physical core)")
+    thread_pool: str = setting("shared", "shared: the three graphs on one onnxruntime pool; per_session: a pool "
+                                         "per graph", choices=THREAD_POOLS)
+    spinning: bool = setting(True, "per_session pools: threads spin after a run (--no-spinning: they sleep)")
+    providers: tuple[str, ...] = setting(("cpu",), "execution providers: cpu, openvino (the openvino extra) or "
+                                                   "onnxruntime's names", metavar="EP")
+    log_level: str = setting("warning", "uvicorn's log level", choices=LOG_LEVELS)
+    cameras: tuple[CameraConfig, ...] = setting(default_factory=lambda: (CameraConfig(),), text=False,
+                                                help="[[cameras]] tables (TOML only)")
 
     def __post_init__(self) -> None:
+        try:
+            check_choices(self)
+        except SettingError as e:
+            raise ConfigError(str(e)) from None
         if not 0 <= self.uav_id < 65536:
             raise ConfigError(f"uav_id must be in 0..65535, got {self.uav_id}")
         if not 0 < self.port < 65536:
             raise ConfigError(f"port must be in 1..65535, got {self.port}")
-        if self.deadline_ms <= 0 or self.frame_tolerance_ms <= 0 or self.max_upload_mb <= 0:
-            raise ConfigError("deadline_ms, frame_tolerance_ms and max_upload_mb must be positive")
-        if self.thread_pool not in ("shared", "per_session"):
-            raise ConfigError(f"thread_pool must be shared or per_session, got {self.thread_pool!r}")
-        if self.value_dtype not in ("fp16", "int8"):
-            raise ConfigError(f"value_dtype must be fp16 or int8, got {self.value_dtype!r}")
-        if self.byte_budget is not None and self.byte_budget < 40:
-            raise ConfigError(f"byte_budget must be at least 40 bytes (an empty blob), got {self.byte_budget}")
+        for name in ("deadline_ms", "frame_tolerance_ms", "max_upload_mb", "pose_stale_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.threads < 0:
+            raise ConfigError(f"threads must be 0 (one per physical core) or more, got {self.threads}")
+        if self.byte_budget is not None and self.byte_budget < EMPTY_BLOB_BYTES:
+            raise ConfigError(f"byte_budget must be at least {EMPTY_BLOB_BYTES} bytes (an empty blob), "
+                              f"got {self.byte_budget}")
         for p in self.peers:
             if not p.startswith(("http://", "https://")):
                 raise ConfigError(f"peer {p!r} is not an http(s) URL")
+        if not self.providers:
+            raise ConfigError("at least one execution provider is needed")
         if not self.cameras:
             raise ConfigError("at least one camera is needed")
 
@@ -111,65 +146,34 @@ class ServeConfig:
 def load_config(path: str | None = None, env: dict[str, str] | None = None, **flags) -> ServeConfig:
     """TOML file, then MCOP_EDGE_* environment variables, then `flags` (None values are ignored)."""
     values: dict = {}
-    if path:
-        try:
-            values.update(tomllib.loads(Path(path).read_text()))
-        except OSError as e:
-            raise ConfigError(f"cannot read config {path}: {e.strerror or e}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"config {path} is not valid TOML: {e}") from None
-    names = {f.name: f for f in dataclasses.fields(ServeConfig)}
-    for key, text in (os.environ if env is None else env).items():
-        if key.startswith(ENV_PREFIX) and key[len(ENV_PREFIX):].lower() in names:
-            values[key[len(ENV_PREFIX):].lower()] = _from_env(key[len(ENV_PREFIX):].lower(), text)
-    values.update({k: v for k, v in flags.items() if v is not None})
-    unknown = set(values) - set(names)
-    if unknown:
-        raise ConfigError(f"unknown setting(s) {sorted(unknown)}; known: {sorted(names)}")
     try:
-        cams = values.get("cameras")
-        if cams is not None:
-            values["cameras"] = tuple(c if isinstance(c, CameraConfig) else CameraConfig(**_tuples(c)) for c in cams)
-        for k in ("peers", "providers"):
-            if k in values:
-                values[k] = tuple(values[k])
-        if values.get("origin") is not None:
-            values["origin"] = tuple(float(v) for v in values["origin"])
-            if len(values["origin"]) != 3:
-                raise ConfigError("origin must be [lat, lon, alt]")
-        return ServeConfig(**values)
-    except TypeError as e:
-        raise ConfigError(f"bad setting: {e}") from None
+        if path:
+            values |= values_of(ServeConfig, _read_toml(path), path)
+        values |= from_env(ServeConfig, os.environ if env is None else env)
+        values |= values_of(ServeConfig, {k: v for k, v in flags.items() if v is not None}, "flags")
+    except SettingError as e:
+        raise ConfigError(str(e)) from None
+    if values.get("cameras") is not None:
+        values["cameras"] = tuple(_camera(c, i) for i, c in enumerate(values["cameras"]))
+    return ServeConfig(**values)
 
 
-def _tuples(d: dict) -> dict:
-    out = dict(d)
-    if "K" in out and out["K"] is not None:
-        out["K"] = tuple(tuple(float(v) for v in row) for row in out["K"])
-    if "offset" in out:
-        out["offset"] = tuple(float(v) for v in out["offset"])
-    return out
+def _read_toml(path: str) -> dict:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read config {path}: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config {path} is not valid TOML: {e}") from None
 
 
-def _from_env(name: str, text: str):
-    if name in ("peers", "providers"):
-        return tuple(p for p in text.split(",") if p)
-    if name == "origin":
-        return tuple(float(v) for v in text.split(","))
-    if name in ("uav_id", "port", "threads", "byte_budget"):
-        try:
-            return int(text)
-        except ValueError:
-            raise ConfigError(f"{ENV_PREFIX}{name.upper()} must be an integer, got {text!r}") from None
-    if name in ("deadline_ms", "frame_tolerance_ms", "max_upload_mb"):
-        try:
-            return float(text)
-        except ValueError:
-            raise ConfigError(f"{ENV_PREFIX}{name.upper()} must be a number, got {text!r}") from None
-    if name == "spinning":
-        if text.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-            raise ConfigError(f"{ENV_PREFIX}SPINNING must be true or false, got {text!r}")
-        return text.lower() in ("1", "true", "yes", "on")
-    if name == "cameras":
-        raise ConfigError("cameras can be set in the TOML file only")
-    return text
+def _camera(table, index: int) -> CameraConfig:
+    """A [[cameras]] table (or a CameraConfig) as a CameraConfig."""
+    if isinstance(table, CameraConfig):
+        return table
+    if not isinstance(table, dict):
+        raise ConfigError(f"cameras[{index}] must be a table, got {table!r}")
+    try:
+        return CameraConfig(**values_of(CameraConfig, table, f"cameras[{index}]"))
+    except SettingError as e:
+        raise ConfigError(str(e)) from None

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from mcop_edge.runtime.classes import CLASS_COLORS_RGB, CLASS_NAMES
-from mcop_edge.runtime.metrics import OccupancyMetrics
+from mcop_edge.runtime.miou import OccupancyMetrics
 from mcop_edge.runtime.topdown import top_down
 
 from .profile_input import first_val_scene

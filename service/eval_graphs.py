@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from mcop_edge.runtime.engine import Engine, EngineOptions
-from mcop_edge.runtime.metrics import OccupancyMetrics
+from mcop_edge.runtime.miou import OccupancyMetrics
 from mcop_edge.runtime.pipeline import predict_swarm
 
 from .profile_input import InputError, read_index

@@ -10,14 +10,13 @@
   it needs with MAV_CMD_SET_MESSAGE_INTERVAL.
 - `time_boot_ms` is mapped to local wall-clock time (runtime/pose_buffer.py: BootClock).
 - The link is lost when no HEARTBEAT came for `link_timeout_s`. The pose is stale when its newest
-  sample is older than `stale_s`.
+  sample is older than `stale_s`; until then a frame newer than that sample gets it, held.
 
 pymavlink is not thread-safe: only the reader thread receives, and sends go through one lock.
 """
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -33,9 +32,11 @@ from mcop_edge.runtime.pose import (
 )
 from mcop_edge.runtime.pose_buffer import BootClock, PoseBuffer, PoseUnavailable
 
-STREAMED = {"ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33}
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-ONBOARD_COMPUTER = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+from .mavlink_dialect import dialect as mav_d
+from .mavlink_dialect import mavutil
+
+STREAMED = (mav_d.MAVLINK_MSG_ID_ATTITUDE, mav_d.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+            mav_d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)  # the rates asked for on the autopilot's first HEARTBEAT
 
 
 @dataclass(frozen=True)
@@ -43,20 +44,17 @@ class MavlinkConfig:
     url: str  # pymavlink connection string, e.g. udpin:127.0.0.1:14551
     origin: tuple[float, float, float] | None = None  # geodetic (lat°, lon°, alt m) of the world origin
     rate_hz: float = 20.0  # requested rate of each pose message
-    stale_s: float = 1.0
+    stale_s: float = 1.0  # a pose older than this is stale; newer frames use the newest sample up to this age
     link_timeout_s: float = 3.0
     history_s: float = 30.0  # how far back a request's timestamp may look
     system_id: int = 245  # our own MAVLink identity
-    component_id: int = ONBOARD_COMPUTER
+    component_id: int = mav_d.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
 class MavlinkPoseSource:
     def __init__(self, cfg: MavlinkConfig) -> None:
-        os.environ["MAVLINK20"] = "1"  # before pymavlink's first import
-        from pymavlink import mavutil
-
         self.cfg = cfg
-        self.buffer = PoseBuffer(horizon_s=cfg.history_s)
+        self.buffer = PoseBuffer(horizon_s=cfg.history_s, hold_s=cfg.stale_s)
         self.gimbal: tuple[float, tuple[float, float, float, float], int] | None = None  # (t, q, flags)
         self._clock = BootClock()
         self._send_lock = threading.Lock()
@@ -70,6 +68,11 @@ class MavlinkPoseSource:
         except Exception as e:  # pymavlink raises OSError or ValueError-ish types for bad URLs
             raise ValueError(f"cannot open MAVLink connection {cfg.url!r}: {e}") from None
         self._thread = threading.Thread(target=self._read, name="mavlink-reader", daemon=True)
+        self._handlers = {"HEARTBEAT": self._on_heartbeat, "ATTITUDE": self._on_attitude,
+                          "ATTITUDE_QUATERNION": self._on_attitude_quaternion,
+                          "GLOBAL_POSITION_INT": self._on_global_position,
+                          "LOCAL_POSITION_NED": self._on_local_position,
+                          "GIMBAL_DEVICE_ATTITUDE_STATUS": self._on_gimbal}
 
     def start(self) -> MavlinkPoseSource:
         self._thread.start()
@@ -115,30 +118,41 @@ class MavlinkPoseSource:
                 continue
             if m is None:
                 continue
-            arrival = time.time()
             kind = m.get_type()
             self.counts[kind] = self.counts.get(kind, 0) + 1
-            if kind == "HEARTBEAT":
-                self._on_heartbeat(m, arrival)
-            elif kind in ("ATTITUDE", "ATTITUDE_QUATERNION"):
-                t = self._clock.to_local(m.time_boot_ms, arrival)
-                R = (quaternion_to_rotation((m.q1, m.q2, m.q3, m.q4)) if kind == "ATTITUDE_QUATERNION"
-                     else ned_euler_to_rotation(m.roll, m.pitch, m.yaw))
-                if np.all(np.isfinite(R)):
-                    self.buffer.add_attitude(t, enu_flu_from_ned_frd(R))
-            elif kind == "GLOBAL_POSITION_INT" and self.cfg.origin is not None:
-                t = self._clock.to_local(m.time_boot_ms, arrival)
-                self.buffer.add_position(t, geodetic_to_enu(m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0, self.cfg.origin))
-            elif kind == "LOCAL_POSITION_NED" and self.cfg.origin is None:
-                t = self._clock.to_local(m.time_boot_ms, arrival)
-                self.buffer.add_position(t, ned_to_enu(np.array([m.x, m.y, m.z])))
-            elif kind == "GIMBAL_DEVICE_ATTITUDE_STATUS":
-                self.gimbal = (self._clock.to_local(m.time_boot_ms, arrival), tuple(m.q), int(m.flags))
+            handler = self._handlers.get(kind)
+            if handler is not None:
+                handler(m, time.time())
+
+    def _local(self, m, arrival: float) -> float:
+        return self._clock.to_local(m.time_boot_ms, arrival)
+
+    def _on_attitude(self, m, arrival: float) -> None:
+        self._add_attitude(self._local(m, arrival), ned_euler_to_rotation(m.roll, m.pitch, m.yaw))
+
+    def _on_attitude_quaternion(self, m, arrival: float) -> None:
+        self._add_attitude(self._local(m, arrival), quaternion_to_rotation((m.q1, m.q2, m.q3, m.q4)))
+
+    def _add_attitude(self, t: float, R_ned_frd: np.ndarray) -> None:
+        if np.all(np.isfinite(R_ned_frd)):
+            self.buffer.add_attitude(t, enu_flu_from_ned_frd(R_ned_frd))
+
+    def _on_global_position(self, m, arrival: float) -> None:
+        if self.cfg.origin is not None:  # the swarm's shared frame: the tangent plane at the origin
+            enu = geodetic_to_enu(m.lat / 1e7, m.lon / 1e7, m.alt / 1000.0, self.cfg.origin)
+            self.buffer.add_position(self._local(m, arrival), enu)
+
+    def _on_local_position(self, m, arrival: float) -> None:
+        if self.cfg.origin is None:
+            self.buffer.add_position(self._local(m, arrival), ned_to_enu(np.array([m.x, m.y, m.z])))
+
+    def _on_gimbal(self, m, arrival: float) -> None:
+        self.gimbal = (self._local(m, arrival), tuple(m.q), int(m.flags))
 
     def _on_heartbeat(self, m, arrival: float) -> None:
         if m.get_srcComponent() == self.cfg.component_id and m.get_srcSystem() == self.cfg.system_id:
             return
-        if m.type == 6:  # MAV_TYPE_GCS: a ground station, not the autopilot
+        if m.type == mav_d.MAV_TYPE_GCS:  # a ground station, not the autopilot
             return
         silent = self._last_heartbeat is None or arrival - self._last_heartbeat > self.cfg.link_timeout_s
         self._last_heartbeat = arrival
@@ -150,6 +164,6 @@ class MavlinkPoseSource:
         sysid, compid = self._target
         interval_us = 1e6 / self.cfg.rate_hz
         with self._send_lock:
-            for msg_id in STREAMED.values():
-                self.conn.mav.command_long_send(sysid, compid, MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval_us,
-                                                0, 0, 0, 0, 0)
+            for msg_id in STREAMED:
+                self.conn.mav.command_long_send(sysid, compid, mav_d.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
+                                                interval_us, 0, 0, 0, 0, 0)

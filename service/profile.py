@@ -23,12 +23,12 @@ import numpy as np
 
 from mcop_edge.runtime import codec, node
 from mcop_edge.runtime import geometry as G
+from mcop_edge.runtime.blob_size import VALUE_DTYPES
 from mcop_edge.runtime.collab import aggregate
 from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.images import decode_image, fit_to_model
 from mcop_edge.runtime.manifest import GRAPH_NAMES, ModelError, read_manifest
 from mcop_edge.runtime.ort_profile import GraphProfile, matmul_gflops, merge_traces, read_records, summarise
-from mcop_edge.runtime.pipeline import UavState, encode_uav
 from mcop_edge.runtime.providers import CPU, THREAD_POOLS, physical_cores, share_thread_pool
 from mcop_edge.runtime.stats import summary
 
@@ -73,8 +73,8 @@ class ProfileConfig:
                 raise ValueError(f"{name} must be at least 1")
         if self.warmup < 0 or self.threads < 0 or self.peers < 0:
             raise ValueError("warmup, threads and peers must be non-negative")
-        if self.value_dtype not in codec.DTYPE_CODES:
-            raise ValueError(f"value dtype must be one of {sorted(codec.DTYPE_CODES)}")
+        if self.value_dtype not in VALUE_DTYPES:
+            raise ValueError(f"value dtype must be one of {VALUE_DTYPES}")
         if self.thread_pool not in THREAD_POOLS:
             raise ValueError(f"thread pool must be one of {THREAD_POOLS}")
         if self.response_format not in FORMATS:
@@ -91,7 +91,7 @@ class ModelRun:
     cfg: ProfileConfig
     cold_start_s: float
     rss_after_load_mib: float
-    peers: list[UavState] = field(default_factory=list)
+    peers: list[tuple[node.Node, node.Frame]] = field(default_factory=list)  # each peer and its frame
     samples: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in (*STAGES, "end_to_end")})
     torch: object | None = None
     torch_samples: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in GRAPH_STAGES})
@@ -108,9 +108,11 @@ class ModelRun:
         return np.stack(images), np.array(mats, dtype=np.float32)
 
     def prepare_peers(self) -> None:
-        for uav in self.inputs.uavs[1:]:
+        for j, uav in enumerate(self.inputs.uavs[1:], start=1):
             images, e2p = self.decode(uav)
-            self.peers.append(encode_uav(self.engine, images, e2p, uav.world_from_ego, uav.altitude))
+            peer = node.Node(self.engine, node.NodeConfig(uav_id=j, value_dtype=self.cfg.value_dtype))
+            frame = peer.encode(images, e2p, uav.world_from_ego, uav.altitude, self.inputs.timestamp_us)
+            self.peers.append((peer, frame))
 
     def chain(self, record: bool, spans: list | None = None) -> dict:
         """One frame of the ego through every stage; returns the arrays the later reports need."""
@@ -124,17 +126,19 @@ class ModelRun:
         with clock("mask"):
             m = self.engine.mask(enc["bev_feat"], ego.altitude)
         with clock("request"):
-            message = codec.encode_request(0, ts, ego.position, ego.yaw, man.fingerprint, m["request"],
-                                           self.cfg.budget)
+            state = node.UavState(enc["occ_feat"], enc["bev_feat"], m["quality"], m["support"], m["request"],
+                                  ego.world_from_ego)
+            asker = node.Node(self.engine, node.NodeConfig(uav_id=0, byte_budget=self.cfg.budget))
+            message = asker.ask(node.Frame(ts, state, ego.altitude))
         blobs, peer_ms = [], []
-        for j, peer in enumerate(self.peers, start=1):
+        for j, (peer, frame) in enumerate(self.peers, start=1):
             p: dict[str, float] = {}
             pclock = _Clock(p, spans, f"peer {j} ")
             with pclock("warp_select"):
-                request = codec.decode_request(message, max_cells=int(np.prod(man.bev.shape)))
-                feats, cells = node.selection(peer, request, man, self.cfg.value_dtype)
+                request = peer.read_request(message)
+                feats, cells = peer.selection(frame, request)
             with pclock("blob_encode"):
-                blobs.append(codec.encode_blob(feats * cells[None], cells, j, 0, ts, self.cfg.value_dtype))
+                blobs.append(peer.pack(frame, request, feats, cells))
             peer_ms.append(p)
         slowest = max(peer_ms, key=lambda p: p["warp_select"] + p["blob_encode"]) if peer_ms else \
             {"warp_select": 0.0, "blob_encode": 0.0}
@@ -299,9 +303,8 @@ def _transmissions(run: ModelRun, cfg: ProfileConfig) -> dict:
     wanted = run.last["mask"]["request"]  # the ego's request mask in the timed rounds
     request = codec.Request(0, run.inputs.timestamp_us, ego.position, ego.yaw, b"", wanted, cfg.budget)
     out = {"threshold": man.quality.threshold, "budget": cfg.budget, "requested_cells": int(wanted.sum())}
-    for dtype in codec.DTYPE_CODES:
-        sizes = [len(node.answer(p, run.inputs.timestamp_us, request, man, j, dtype))
-                 for j, p in enumerate(run.peers, start=1)]
+    for dtype in VALUE_DTYPES:
+        sizes = [len(peer.blob(frame, request, dtype)) for peer, frame in run.peers]
         out[dtype] = {"per_peer": sizes, "mean": float(np.mean(sizes)) if sizes else 0.0}
     return out
 

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from mcop_edge.runtime.blob_size import VALUE_DTYPES
+
 from .cli_util import non_negative_int
 
 DEFAULT_MODELS = "models/zoo/tiny"
@@ -35,7 +37,7 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def add_parser(sub) -> None:
+def add_parsers(sub) -> None:
     p = sub.add_parser("profile", help="latency per stage and graph, operators, FLOPs, memory, bytes (or --url load)",
                        description="Time every stage of one UAV's frame on this machine for one or more model "
                                    "folders (rounds interleaved), with onnxruntime's operator profile, FLOPs against "
@@ -59,7 +61,7 @@ def add_parser(sub) -> None:
     p.add_argument("--frame", type=non_negative_int, default=0, help="frame of the scene (default 0)")
     p.add_argument("--camera-size", type=_size, metavar="WxH", help="re-encode the images at a camera's native size")
     p.add_argument("--budget", type=_positive(int), help="byte budget of the ego's requests")
-    p.add_argument("--value-dtype", default="fp16", choices=["fp16", "int8"], help="of the blobs (default fp16)")
+    p.add_argument("--value-dtype", default="fp16", choices=VALUE_DTYPES, help="of the blobs (default fp16)")
     p.add_argument("--format", default="json", choices=["json", "npz", "png"], help="response format (default json)")
     p.add_argument("--op-runs", type=_positive(int), default=10, help="runs under onnxruntime's profiler (default 10)")
     p.add_argument("--top", type=_positive(int), default=8, help="operators and nodes listed per graph (default 8)")

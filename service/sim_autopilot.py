@@ -12,7 +12,6 @@ Trajectories (ENU metres around `center`, level flight, nose along the velocity)
 from __future__ import annotations
 
 import math
-import os
 import signal
 import time
 from dataclasses import dataclass
@@ -22,10 +21,14 @@ import numpy as np
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.pose import ENU_FROM_NED, FLU_FROM_FRD, enu_to_geodetic, rotation_to_quaternion
 
+from .mavlink_dialect import dialect as mav_d
+from .mavlink_dialect import mavutil
+
 TRAJECTORIES = ("hover", "orbit", "lawnmower")
-MSG_HEARTBEAT, MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION = 0, 30, 31
-MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT = 32, 33
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MSG_HEARTBEAT, MSG_ATTITUDE = mav_d.MAVLINK_MSG_ID_HEARTBEAT, mav_d.MAVLINK_MSG_ID_ATTITUDE
+MSG_ATTITUDE_QUATERNION = mav_d.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT = mav_d.MAVLINK_MSG_ID_LOCAL_POSITION_NED, \
+    mav_d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 
 
 @dataclass(frozen=True)
@@ -81,9 +84,6 @@ def ned_attitude(yaw_enu: float, pitch_down: float = 0.0, roll: float = 0.0) -> 
 
 def run(connect: str, traj: Trajectory, origin: tuple[float, float, float], system_id: int = 1,
         rate_hz: float = 10.0, duration: float | None = None, log=print) -> int:
-    os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
-
     conn = mavutil.mavlink_connection(connect, source_system=system_id, source_component=1)
     mav = conn.mav
     period = 1.0 / rate_hz
@@ -109,13 +109,14 @@ def run(connect: str, traj: Trajectory, origin: tuple[float, float, float], syst
                 _send(mav, msg, boot_ms, pos, yaw, traj, t, origin)
             wait = max(0.0, min(d for m, d in due.items() if intervals[m] is not None) - time.monotonic())
             m = conn.recv_match(type="COMMAND_LONG", blocking=True, timeout=min(wait, 0.05) or 0.001)
-            if m is not None and m.command == MAV_CMD_SET_MESSAGE_INTERVAL:
+            if m is not None and m.command == mav_d.MAV_CMD_SET_MESSAGE_INTERVAL:
                 msg_id, us = int(m.param1), m.param2
                 ok = msg_id in intervals and msg_id != MSG_HEARTBEAT
                 if ok:
                     intervals[msg_id] = None if us < 0 else period if us == 0 else us / 1e6
                     due[msg_id] = 0.0
-                mav.command_ack_send(MAV_CMD_SET_MESSAGE_INTERVAL, 0 if ok else 3)  # ACCEPTED / UNSUPPORTED
+                mav.command_ack_send(mav_d.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                     mav_d.MAV_RESULT_ACCEPTED if ok else mav_d.MAV_RESULT_UNSUPPORTED)
     except KeyboardInterrupt:
         pass
     finally:
@@ -131,7 +132,7 @@ def _send(mav, msg: int, boot_ms: int, pos: np.ndarray, yaw: float, traj: Trajec
     dt = 0.05
     vel = (traj.state(t + dt)[0] - traj.state(t - dt)[0]) / (2 * dt) if t > dt else np.zeros(3)
     if msg == MSG_HEARTBEAT:
-        mav.heartbeat_send(2, 3, 0, 0, 4)  # MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_STATE_ACTIVE
+        mav.heartbeat_send(mav_d.MAV_TYPE_QUADROTOR, mav_d.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, mav_d.MAV_STATE_ACTIVE)
     elif msg == MSG_ATTITUDE:
         mav.attitude_send(boot_ms, roll, pitch, yaw_ned, 0.0, 0.0, 0.0)
     elif msg == MSG_ATTITUDE_QUATERNION:

@@ -219,6 +219,8 @@ def test_cli_errors(checkpoint, tmp_path):
              (["--checkpoint", str(tmp_path / "junk.pt")], "cannot be read"),
              (["--checkpoint", str(checkpoint), "--opset", "13"], "opset must be in 17..20"),
              (["--checkpoint", str(checkpoint), "--int8"], "--int8 needs --data"),
+             # regression: --fp16 without --data wrote the graphs, then died on a KeyError in the report
+             (["--checkpoint", str(checkpoint), "--fp16"], "--fp16 needs --data"),
              (["--checkpoint", str(checkpoint), "--parity-frames", "0"], "positive integer")]
     for args, message in cases:
         r = _cli(*args, "--out", str(out))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mcop_edge.runtime import codec
-from mcop_edge.runtime.blob_size import blob_bytes
+from mcop_edge.runtime.blob_size import VALUE_DTYPES, blob_bytes
 
 FP = "ab" * 32  # a model fingerprint (sha256 hex)
 
@@ -19,7 +19,7 @@ def features_and_cells(share: float, C=8, Y=32, X=32, seed=0):
     return feats, cells
 
 
-@pytest.mark.parametrize("dtype", ["fp16", "int8"])
+@pytest.mark.parametrize("dtype", VALUE_DTYPES)
 @pytest.mark.parametrize("share", [0.0, 0.01, 0.5, 1.0])  # 1 % → sorted indices, 50 % → bitmap
 def test_round_trip_and_size(dtype, share):
     feats, cells = features_and_cells(share)

@@ -29,7 +29,7 @@ def test_known_ground_points_land_where_expected_in_the_camera():
     pose = P.pose_from_mavlink(0.0, 0.0, np.pi / 2 - np.radians(30), 20.0, 10.0, -50.0)  # ENU yaw 30°
     down = P.Camera.fixed(K, pitch_down=np.pi / 2)
     oblique = P.Camera.fixed(K, pitch_down=np.pi / 4)
-    e2p = P.ego_to_pixel(pose, [down, oblique]).astype(np.float64)
+    e2p = P.rig_ego_to_pixel(pose, [down, oblique]).astype(np.float64)
     heading = np.array([np.cos(np.radians(30)), np.sin(np.radians(30)), 0.0])
     ego_from_world = G.invert_rigid(pose.world_from_ego())
     centre = np.array([(W - 1) / 2, (H - 1) / 2])

@@ -8,7 +8,7 @@ from mcop_edge.runtime.pose_buffer import BootClock, PoseBuffer, PoseUnavailable
 
 
 def test_interpolates_position_linearly_and_attitude_by_slerp():
-    buf = PoseBuffer(max_extrapolate_s=0.1)
+    buf = PoseBuffer(hold_s=0.1)
     for t, yaw in ((10.0, 0.0), (10.1, 0.4)):
         buf.add_attitude(t, G.body_attitude(yaw, 0.1, 0.0))
     buf.add_position(10.0, np.array([0.0, 0.0, 50.0]))
@@ -17,13 +17,27 @@ def test_interpolates_position_linearly_and_attitude_by_slerp():
     assert np.allclose(p.position, [0.5, -1.0, 50.5])
     assert np.allclose(p.rotation, G.body_attitude(0.2, 0.1, 0.0), atol=1e-9) and np.isclose(p.yaw, 0.2)
     assert p.time_us == 10_050_000
-    held = buf.pose_at(10.19)  # attitude held (within the extrapolation limit), position still interpolated
+    held = buf.pose_at(10.19)  # attitude held (within hold_s), position still interpolated
     assert np.isclose(held.yaw, 0.4) and np.allclose(held.position, [1.9, -3.8, 51.9])
-    with pytest.raises(PoseUnavailable, match="attitude is .* older"):
+    with pytest.raises(PoseUnavailable, match="newest attitude is .* older"):
         buf.pose_at(10.5)
     with pytest.raises(PoseUnavailable, match="before the oldest"):
         buf.pose_at(9.0)
     assert buf.latest_time() == 10.1
+
+
+def test_a_4_hz_autopilot_keeps_a_pose_until_it_is_stale():
+    """Regression: the newest sample was refused 0.2 s after it came, though the pose is stale only
+    after `hold_s` (1 s): a 4 Hz autopilot made /readyz answer 503 on a fifth of its polls."""
+    buf = PoseBuffer()
+    for i in range(5):  # samples every 0.25 s, the newest at 1.00 s
+        buf.add_attitude(i * 0.25, G.body_attitude(0.1 * i, 0.0, 0.0))
+        buf.add_position(i * 0.25, np.array([float(i), 0.0, 50.0]))
+    held = buf.pose_at(1.21)
+    assert np.allclose(held.position, [4.0, 0.0, 50.0]) and np.isclose(held.yaw, 0.4)  # the newest, held
+    assert buf.pose_at(1.99).position[0] == 4.0
+    with pytest.raises(PoseUnavailable, match="held for at most 1.0 s"):
+        buf.pose_at(2.01)
 
 
 def test_empty_buffer_and_horizon():
@@ -34,7 +48,7 @@ def test_empty_buffer_and_horizon():
         buf.add_attitude(i * 0.1, np.eye(3))
         buf.add_position(i * 0.1, np.zeros(3))
     with pytest.raises(PoseUnavailable, match="before the oldest"):
-        buf.pose_at(3.0)  # dropped: older than the 1 s horizon
+        buf.pose_at(2.5)  # dropped: older than the 1 s horizon (and than the 1 s hold)
     assert buf.pose_at(4.5).time_us == 4_500_000
 
 

@@ -1,4 +1,10 @@
-"""Serve configuration (file, environment, flags) and image preprocessing with intrinsics kept exact."""
+"""Serve configuration (file, environment, flags, all from the dataclass fields) and image
+preprocessing with intrinsics kept exact."""
+
+import argparse
+import dataclasses
+import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -6,7 +12,10 @@ import pytest
 
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.images import ImageError, decode_image, fit_to_model, scale_intrinsics
-from mcop_edge.service.config import ConfigError, load_config
+from mcop_edge.service import settings
+from mcop_edge.service.config import ConfigError, ServeConfig, load_config
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_file_then_environment_then_flags(tmp_path):
@@ -26,6 +35,51 @@ def test_file_then_environment_then_flags(tmp_path):
         load_config(None, env={"MCOP_EDGE_PORT": "eighty"})
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(str(tmp_path / "missing.toml"), env={})
+
+
+def test_every_setting_is_a_flag_and_a_variable_of_the_same_type(tmp_path):
+    """One source: each text field of ServeConfig gives --flag and MCOP_EDGE_NAME, read the same way."""
+    parser = argparse.ArgumentParser()
+    settings.add_flags(parser, ServeConfig)
+    samples = {int: "7", float: "2.5", str: "x", bool: "false"}
+    for f, hint in settings.text_fields(ServeConfig):
+        base = settings._optional_of(hint)
+        text = {"origin": "47.1,8.5,400", "peers": "http://a:1,http://b:2", "providers": "cpu",
+                "value_dtype": "int8", "thread_pool": "per_session", "log_level": "info"}.get(f.name, samples.get(base))
+        from_env = settings.from_env(ServeConfig, {f"MCOP_EDGE_{f.name.upper()}": text})[f.name]
+        flag = "--" + f.name.replace("_", "-")
+        argv = ["--no-" + flag[2:]] if base is bool else [flag, text]
+        from_flag = settings.from_args(ServeConfig, parser.parse_args(argv))[f.name]
+        assert from_env == from_flag, f.name
+    assert [f.name for f in dataclasses.fields(ServeConfig) if not f.metadata["text"]] == ["cameras"]
+    both = settings.from_args(ServeConfig, parser.parse_args(["--peer", "http://a:1", "--peers", "http://b:2,http://c:3"]))
+    assert both["peers"] == ("http://a:1", "http://b:2", "http://c:3")
+
+
+def test_wrong_types_are_refused_by_name_in_every_source(tmp_path):
+    f = tmp_path / "uav.toml"
+    cases = (('port = "8101"\n', "port must be an integer"), ("spinning = 1\n", "spinning must be a boolean"),
+             ("origin = [1, 2]\n", "origin must have 3 items"), ("threads = -1\n", "threads must be"),
+             ("byte_budget = 35\n", "at least 36 bytes"), ("pose_stale_s = 0\n", "pose_stale_s must be"),
+             ('value_dtype = "fp8"\n', "value_dtype must be one of fp16, int8"),
+             ("[[cameras]]\nK = [[1, 0], [0, 1]]\n", "K must be"),
+             ("[[cameras]]\nwidth = 0\n", "width and height"), ("cameras = [3]\n", "must be a table"))
+    for text, message in cases:
+        f.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            load_config(str(f), env={})
+    for env, message in (({"MCOP_EDGE_SPINNING": "maybe"}, "MCOP_EDGE_SPINNING must be true or false"),
+                         ({"MCOP_EDGE_DEADLINE_MS": "nan"}, "MCOP_EDGE_DEADLINE_MS must be a finite number"),
+                         ({"MCOP_EDGE_ORIGIN": "1,2"}, "MCOP_EDGE_ORIGIN must be 3 comma-separated")):
+        with pytest.raises(ConfigError, match=message):
+            load_config(None, env=env)
+
+
+def test_the_settings_table_lists_every_setting():
+    text = (REPO / "docs" / "SERVE.md").read_text()
+    table = text[text.index("| setting |"):text.index("\n\n", text.index("| setting |"))]
+    documented = {n for row in table.splitlines() for n in re.findall(r"`\[*(\w+)\]*`", row.split("|")[1])}
+    assert documented == {f.name for f in dataclasses.fields(ServeConfig)}
 
 
 def test_resize_and_crop_keep_projections_exact():

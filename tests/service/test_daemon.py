@@ -19,16 +19,14 @@ import numpy as np
 import pytest
 
 from mcop_edge.runtime import codec
-from mcop_edge.runtime.bev_warp import src_from_dst
-from mcop_edge.runtime.collab import aggregate, select
 from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.images import decode_image
-from mcop_edge.runtime.pipeline import encode_uav
-from mcop_edge.runtime.pose import Camera, ego_to_pixel
-from mcop_edge.service.app import parse_pose
+from mcop_edge.runtime.node import Node, NodeConfig
+from mcop_edge.runtime.pose import Camera, rig_ego_to_pixel
 from mcop_edge.service.config import CameraConfig
 from mcop_edge.service.demo import ORIGIN, daemon_toml, get, post_form, uav_frame
 from mcop_edge.service.peers import HMAC_HEADER, REQUEST_TYPE, sign
+from mcop_edge.service.pose_field import parse_pose
 
 REPO = Path(__file__).resolve().parents[2]
 MODELS = str(REPO / "models" / "zoo" / "tiny")
@@ -95,23 +93,22 @@ def test_two_daemons_fuse_exactly_what_the_graphs_compute_in_process(swarm):
         served, served_mask = z["labels"], z["received_mask"]
 
     engine = Engine(MODELS, EngineOptions(intra_op_threads=1))
-    states = []
-    for u in ufs:  # the daemon's path, in this process
+    nodes = [Node(engine, NodeConfig(uav_id=k + 1)) for k in range(2)]  # the daemons' protocol, in process
+    frames = []
+    for node, u in zip(nodes, ufs):
         img = decode_image(u.images[0].read_bytes())
         cam = CameraConfig(**{**u.cameras[0], "K": tuple(map(tuple, u.cameras[0]["K"]))})
         pose = parse_pose(u.pose_json, ORIGIN, t)
-        e2p = ego_to_pixel(pose, [Camera(cam.intrinsics(), cam.camera().body_from_camera)])
-        states.append(encode_uav(engine, img[None], e2p, pose.world_from_ego(), pose.altitude))
-    ego, peer = states
-    man = engine.manifest
-    feats, cells = select(peer.bev_feat, peer.support, ego.request, man.bev,
-                          src_from_dst(ego.world_from_ego, peer.world_from_ego))
-    blob = codec.decode_blob(codec.encode_blob(feats, cells, 2, 1, t))  # what travels: fp16
-    received, mask = aggregate([blob.dense()], [blob.cells], feats.shape)
-    expected = engine.fuse(ego.occ_feat, received, mask)["labels"]
-    assert np.array_equal(served_mask, mask)
+        e2p = rig_ego_to_pixel(pose, [Camera(cam.intrinsics(), cam.camera().body_from_camera)])
+        frames.append(node.encode(img[None], e2p, pose.world_from_ego(), pose.altitude, t))
+    ego, peer = nodes
+    blob = peer.answer(frames[1], ego.ask(frames[0]))
+    absorbed = ego.absorb([blob])
+    expected = ego.fuse(frames[0], absorbed)["labels"]
+    assert absorbed.reports[0].error == "" and absorbed.reports[0].sender == 2
+    assert np.array_equal(served_mask, absorbed.mask)
     assert np.array_equal(served, expected)
-    assert summary["peers"][0]["bytes"] == len(codec.encode_blob(feats, cells, 2, 1, t))
+    assert summary["peers"][0]["bytes"] == len(blob) == summary["bytes_received"]
 
 
 def test_bad_inputs_get_4xx_json_and_the_daemon_keeps_serving(swarm, tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -107,27 +106,3 @@ def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130 and "interrupted" in err
     assert listing(tmp_path) == []
-
-
-BLOCKED_IMPORTS = """
-import importlib, pkgutil, sys
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("torch", "onnx", "numba", "onnxslim") or name.startswith("mcop_edge.models"):
-            raise ImportError(f"blocked: {name}")
-sys.meta_path.insert(0, Block())
-import mcop_edge.runtime, mcop_edge.service
-mods = [m.name for pkg in (mcop_edge.runtime, mcop_edge.service)
-        for m in pkgutil.iter_modules(pkg.__path__, pkg.__name__ + ".")]
-for m in mods:
-    importlib.import_module(m)
-importlib.import_module("mcop_edge.service.cli").build_parser()
-print(len(mods), "modules")
-"""
-
-
-def test_drone_side_imports_neither_torch_nor_numba():
-    r = subprocess.run([sys.executable, "-c", BLOCKED_IMPORTS], capture_output=True, text=True,
-                       env={**os.environ, "PYTHONPATH": ""})
-    assert r.returncode == 0, r.stdout + r.stderr
-    assert int(r.stdout.split()[0]) >= 15

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mcop_edge.runtime.classes import FREE
-from mcop_edge.runtime.metrics import OccupancyMetrics, confusion_matrix, geometric_iou, iou_per_class, mean_iou
+from mcop_edge.runtime.miou import OccupancyMetrics, confusion_matrix, geometric_iou, iou_per_class, mean_iou
 
 
 def test_confusion_matrix_counts_rows_truth_columns_prediction():

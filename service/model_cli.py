@@ -1,0 +1,154 @@
+"""`mcop-edge train`, `eval` and `export`: the training side (the train extra, imported inside the
+handlers; `eval --models` runs the exported graphs without torch)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .cli_util import PROG, CliError, check_writable_file, need_extra, non_negative_int, positive_int, write_text
+
+
+def add_parsers(sub) -> None:
+    _add_train(sub)
+    _add_eval(sub)
+    _add_export(sub)
+
+
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"must be 'on' or 'off', got {text!r}")
+    return text == "on"
+
+def _unit_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number between 0 and 1, got {text!r}")
+    return v
+
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
+                       description="Train the MCOP network: AdamW (peak lr: tiny 1e-3, paper 2e-4) with a cosine "
+                                   "schedule, augmentation, checkpoints (OUT/last.pt each epoch, OUT/model.pt at "
+                                   "the end), resume. "
+                                   "Multi-GPU: torchrun --nproc-per-node N -m mcop_edge.service.cli train ...")
+    p.add_argument("--data", required=True, help="benchmark folder (mcop-edge synth)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
+    p.add_argument("--collab", type=_on_off, default=True, help="on (default): train with peers; off: alone")
+    p.add_argument("--compress", default="aar", choices=["aar", "avg", "conv", "none"])
+    p.add_argument("--aar-straight-through", type=_on_off, default=True, metavar="on|off",
+                   help="on (default): the task loss also reaches AAR's occupancy logits through the valid "
+                        "mask; off: they learn from their BCE alone (the forward is the same either way)")
+    p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
+    p.add_argument("--select", default="dmpg", choices=["dmpg", "full"],
+                   help="what peers send in training: dmpg (default) or full (every cell; the DMPG ablation)")
+    p.add_argument("--epochs", type=positive_int, default=6)
+    p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
+    p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--max-steps", type=positive_int, help="stop after this many steps (smoke runs)")
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+def cmd_train(args: argparse.Namespace) -> int:
+    tr = need_extra("mcop_edge.models.train", "train")
+    from mcop_edge.models.data.reader import DatasetError
+
+    cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
+                         aar_straight_through=args.aar_straight_through, threshold=args.threshold,
+                         select=args.select, epochs=args.epochs, lr=args.lr, batch_frames=args.batch_frames,
+                         seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
+    if (Path(args.out) / "last.pt").exists() and not args.resume:
+        raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "
+                       "or choose another --out")
+    try:
+        summary = tr.train(cfg, progress=not args.quiet)
+    except (DatasetError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print(f"trained {summary['steps']} steps in {summary['seconds']:.0f} s on {summary['device']}; "
+          f"model: {Path(args.out) / 'model.pt'}")
+    return 0
+
+def _add_eval(sub) -> None:
+    p = sub.add_parser("eval", help="single-UAV vs collaborative mIoU and CV of a checkpoint (or exported graphs)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--checkpoint", help="a checkpoint, evaluated in PyTorch")
+    p.add_argument("--models", help="an exported model folder, evaluated under onnxruntime (no torch)")
+    p.add_argument("--split", default="val", choices=["train", "val", "test"])
+    p.add_argument("--uavs", type=positive_int, help="use the first N UAVs of each frame")
+    p.add_argument("--threshold", type=_unit_float, help="DMPG threshold ξ (default: the checkpoint's)")
+    p.add_argument("--select", choices=["dmpg", "full"],
+                   help="what peers send: dmpg (requested ∩ supported cells) or full (every cell); "
+                        "default: the checkpoint's")
+    p.add_argument("--max-frames", type=positive_int)
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    if (args.checkpoint is None) == (args.models is None):
+        raise CliError("give --checkpoint (PyTorch) or --models (the exported graphs under onnxruntime)")
+    if args.json:
+        check_writable_file(args.json)
+    if args.models:
+        r = _eval_graphs(args)
+    else:
+        ev = need_extra("mcop_edge.models.evaluate", "train")
+        from mcop_edge.models.checkpoint import CheckpointError
+        from mcop_edge.models.data.reader import DatasetError
+
+        try:
+            r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split,
+                                          uavs=args.uavs, threshold=args.threshold, select=args.select,
+                                          max_frames=args.max_frames), progress=not args.quiet)
+        except (CheckpointError, DatasetError, ValueError) as e:
+            raise CliError(str(e)) from None
+    for name in ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm"):
+        s = r[name]
+        miou = "n/a" if s["miou"] is None else f"{100 * s['miou']:.2f}"
+        geo = "n/a" if s["geometric_iou"] is None else f"{100 * s['geometric_iou']:.2f}"
+        print(f"{name:28s} mIoU {miou:>6s}  geometric IoU {geo:>6s}")
+    if args.models:
+        if args.json:
+            write_text(args.json, json.dumps(r, indent=1) + "\n")
+        return 0
+    cv = r["cv_bytes"]
+    print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
+          f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
+    if args.json:
+        write_text(args.json, json.dumps(r, indent=1) + "\n")
+    return 0
+
+def _eval_graphs(args: argparse.Namespace) -> dict:
+    from mcop_edge.runtime.manifest import ModelError
+    from mcop_edge.runtime.providers import share_thread_pool
+    from mcop_edge.service.eval_graphs import evaluate_graphs
+    from mcop_edge.service.profile_input import InputError
+
+    for flag in ("uavs", "threshold", "select"):
+        if getattr(args, flag) is not None:
+            raise CliError(f"--{flag} applies to --checkpoint only (the graphs' ξ and selection are fixed at export)")
+    share_thread_pool(0)  # the three graphs on one pool (docs/RESULTS.md, "Thread pools")
+    try:
+        return evaluate_graphs(args.models, args.data, args.split, args.max_frames, progress=not args.quiet)
+    except (ModelError, InputError, ValueError) as e:
+        raise CliError(str(e)) from None
+
+def _add_export(sub) -> None:
+    # the flags belong to export/options.py; they are parsed there, so that listing this command
+    # imports nothing of the training side (`mcop-edge export --help` shows them)
+    p = sub.add_parser("export", help="split a checkpoint into encoder/mask/fusion ONNX graphs + manifest",
+                       add_help=False, description="Same as python export/to_onnx.py; see --help.")
+    p.set_defaults(func=cmd_export, passthrough=True)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    to_onnx = need_extra("mcop_edge.export.to_onnx", "train")
+    return to_onnx.main(args.rest, prog=f"{PROG} export")
