@@ -37,6 +37,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)
 
+
 def cmd_synth(args: argparse.Namespace) -> int:
     gen = need_extra("mcop_edge.models.data.synth.generate", "synth")
     cfg = gen.SynthConfig(out=args.out, preset=args.preset, scenes=args.scenes, frames=args.frames, uavs=args.uavs,
@@ -61,6 +62,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         write_text(args.json, json.dumps(figures, indent=1) + "\n")
     return 0
 
+
 def _preview(root: Path, scene: str | None, frame: int, out: Path) -> Path:
     from mcop_edge.models.data.reader import DatasetError, SynthDataset
     from mcop_edge.models.data.synth.preview import write_preview
@@ -79,6 +81,7 @@ def _preview(root: Path, scene: str | None, frame: int, out: Path) -> Path:
     except DatasetError as e:
         raise CliError(str(e)) from None
 
+
 def _add_view(sub) -> None:
     p = sub.add_parser("view", help="render a contact sheet PNG of one benchmark frame",
                        description="Write a PNG with each UAV's images beside top-down maps of its labels, "
@@ -92,12 +95,14 @@ def _add_view(sub) -> None:
     p.add_argument("--json", metavar="FILE", help="with --stats: also write them as JSON")
     p.set_defaults(func=cmd_view)
 
+
 def cmd_view(args: argparse.Namespace) -> int:
     if args.stats:
         return _stats(Path(args.data), args.json)
     out = Path(args.out) if args.out else Path(args.data) / "preview.png"
     print(_preview(Path(args.data), args.scene, args.frame, out))
     return 0
+
 
 def _stats(root: Path, json_path: str | None) -> int:
     from mcop_edge.models.data.reader import DatasetError, SynthDataset

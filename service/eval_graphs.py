@@ -49,10 +49,11 @@ def _load(root: Path, scene: str, frame: int, uavs: int) -> dict:
 
 
 def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int | None = None,
-                    providers: tuple[str, ...] = ("cpu",), progress: bool = True) -> dict:
+                    providers: tuple[str, ...] = ("cpu",), openvino_precision: str = "f32",
+                    progress: bool = True) -> dict:
     from tqdm import tqdm
 
-    engine = Engine(models, EngineOptions(providers=providers))
+    engine = Engine(models, EngineOptions(providers=providers, openvino_precision=openvino_precision))
     root = Path(data)
     keys = _frames(root, split, max_frames)
     alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
@@ -67,5 +68,6 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
             alone_swarm.update(alone[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
             collab.update(together[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
     return {"models": models, "split": split, "frames": len(keys), "providers": engine.providers,
+            "openvino_precision": openvino_precision if "OpenVINOExecutionProvider" in engine.providers else None,
             "single_in_mask_camera": alone_cam.summary(), "single_in_mask_swarm": alone_swarm.summary(),
             "collaborative_in_mask_swarm": collab.summary(), "seconds": round(time.perf_counter() - start, 1)}

@@ -7,6 +7,8 @@ import argparse
 import json
 from pathlib import Path
 
+from mcop_edge.runtime.providers import OPENVINO_PRECISIONS
+
 from .cli_util import PROG, CliError, check_writable_file, need_extra, non_negative_int, positive_int, write_text
 
 
@@ -21,6 +23,7 @@ def _on_off(text: str) -> bool:
         raise argparse.ArgumentTypeError(f"must be 'on' or 'off', got {text!r}")
     return text == "on"
 
+
 def _unit_float(text: str) -> float:
     try:
         v = float(text)
@@ -29,6 +32,7 @@ def _unit_float(text: str) -> float:
     if not 0.0 < v < 1.0:
         raise argparse.ArgumentTypeError(f"must be a number between 0 and 1, got {text!r}")
     return v
+
 
 def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
@@ -57,6 +61,7 @@ def _add_train(sub) -> None:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 
+
 def cmd_train(args: argparse.Namespace) -> int:
     tr = need_extra("mcop_edge.models.train", "train")
     from mcop_edge.models.data.reader import DatasetError
@@ -76,6 +81,7 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"model: {Path(args.out) / 'model.pt'}")
     return 0
 
+
 def _add_eval(sub) -> None:
     p = sub.add_parser("eval", help="single-UAV vs collaborative mIoU and CV of a checkpoint (or exported graphs)")
     p.add_argument("--data", required=True)
@@ -88,13 +94,19 @@ def _add_eval(sub) -> None:
                    help="what peers send: dmpg (requested ∩ supported cells) or full (every cell); "
                         "default: the checkpoint's")
     p.add_argument("--max-frames", type=positive_int)
+    p.add_argument("--providers", nargs="+", metavar="EP", help="with --models: cpu (default) or openvino")
+    p.add_argument("--openvino-precision", choices=OPENVINO_PRECISIONS,
+                   help="with --providers openvino: the CPU device's inference precision (default f32)")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
 
+
 def cmd_eval(args: argparse.Namespace) -> int:
     if (args.checkpoint is None) == (args.models is None):
         raise CliError("give --checkpoint (PyTorch) or --models (the exported graphs under onnxruntime)")
+    if args.checkpoint and (args.providers or args.openvino_precision):
+        raise CliError("--providers and --openvino-precision apply to --models only")
     if args.json:
         check_writable_file(args.json)
     if args.models:
@@ -126,9 +138,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         write_text(args.json, json.dumps(r, indent=1) + "\n")
     return 0
 
+
 def _eval_graphs(args: argparse.Namespace) -> dict:
     from mcop_edge.runtime.manifest import ModelError
-    from mcop_edge.runtime.providers import share_thread_pool
+    from mcop_edge.runtime.providers import ProviderError, share_thread_pool
     from mcop_edge.service.eval_graphs import evaluate_graphs
     from mcop_edge.service.profile_input import InputError
 
@@ -137,9 +150,11 @@ def _eval_graphs(args: argparse.Namespace) -> dict:
             raise CliError(f"--{flag} applies to --checkpoint only (the graphs' ξ and selection are fixed at export)")
     share_thread_pool(0)  # the three graphs on one pool (docs/RESULTS.md, "Thread pools")
     try:
-        return evaluate_graphs(args.models, args.data, args.split, args.max_frames, progress=not args.quiet)
-    except (ModelError, InputError, ValueError) as e:
+        return evaluate_graphs(args.models, args.data, args.split, args.max_frames, tuple(args.providers or ("cpu",)),
+                               args.openvino_precision or "f32", progress=not args.quiet)
+    except (ModelError, ProviderError, InputError, ValueError) as e:
         raise CliError(str(e)) from None
+
 
 def _add_export(sub) -> None:
     # the flags belong to export/options.py; they are parsed there, so that listing this command

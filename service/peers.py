@@ -54,9 +54,9 @@ def _ask(pool_start: float, peer: str, body: bytes, key: str | None, timeout: fl
     except urllib.error.HTTPError as e:
         detail = e.read(2000).decode(errors="replace")
         return PeerAnswer(peer, "error", ms=(time.perf_counter() - pool_start) * 1e3, detail=f"{e.code}: {detail}")
-    except (urllib.error.URLError, OSError, TimeoutError) as e:
+    except (urllib.error.URLError, OSError) as e:  # TimeoutError is an OSError; urllib wraps a connect timeout
         reason = getattr(e, "reason", e)
-        status = "timeout" if "timed out" in str(reason) else "error"
+        status = "timeout" if isinstance(reason, TimeoutError) else "error"
         return PeerAnswer(peer, status, ms=(time.perf_counter() - pool_start) * 1e3, detail=str(reason))
 
 

@@ -64,12 +64,7 @@ def from_text(hint, text: str):
         return _number(text)
     if typing.get_origin(hint) is tuple:
         args = typing.get_args(hint)
-        items = [t.strip() for t in text.split(",") if t.strip()]
-        if args[-1] is Ellipsis:
-            return tuple(from_text(args[0], t) for t in items)
-        if len(items) != len(args):
-            raise SettingError(f"must be {len(args)} comma-separated values, got {text!r}")
-        return tuple(from_text(a, t) for a, t in zip(args, items))
+        return _tuple(args, [t.strip() for t in text.split(",") if t.strip()], from_text)
     return text
 
 
@@ -89,13 +84,17 @@ def from_value(hint, value):
             return from_text(base, value)
         if not isinstance(value, (list, tuple)):
             raise SettingError(f"must be a list, got {value!r}")
-        args = typing.get_args(base)
-        if args[-1] is Ellipsis:
-            return tuple(from_value(args[0], v) for v in value)
-        if len(value) != len(args):
-            raise SettingError(f"must have {len(args)} items, got {len(value)}")
-        return tuple(from_value(a, v) for a, v in zip(args, value))
+        return _tuple(typing.get_args(base), value, from_value)
     return value
+
+
+def _tuple(args: tuple, items, convert) -> tuple:
+    """`items` converted to `tuple[X, ...]` (any length) or `tuple[X, Y, Z]` (that many)."""
+    if args[-1] is Ellipsis:
+        return tuple(convert(args[0], v) for v in items)
+    if len(items) != len(args):
+        raise SettingError(f"must have {len(args)} items (comma-separated as text), got {len(items)}")
+    return tuple(convert(a, v) for a, v in zip(args, items))
 
 
 def values_of(cls, given: Mapping[str, object], source: str) -> dict:

@@ -70,6 +70,7 @@ def _floats(n: int, what: str):
 
     return parse
 
+
 def _add_sim_autopilot(sub) -> None:
     p = sub.add_parser("sim-autopilot", help="a simulated MAVLink 2 autopilot flying a trajectory",
                        description="Send HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED and GLOBAL_POSITION_INT of a "
@@ -93,6 +94,7 @@ def _add_sim_autopilot(sub) -> None:
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until killed)")
     p.set_defaults(func=cmd_sim_autopilot)
 
+
 def cmd_sim_autopilot(args: argparse.Namespace) -> int:
     from mcop_edge.service import sim_autopilot as sim
 
@@ -107,6 +109,7 @@ def cmd_sim_autopilot(args: argparse.Namespace) -> int:
         return sim.run(args.connect, traj, args.origin, args.system_id, args.rate, args.duration)
     except OSError as e:
         raise CliError(f"cannot use {args.connect}: {e}") from None
+
 
 def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="K daemons + K simulated autopilots on loopback playing a benchmark scene",
@@ -123,6 +126,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--mavlink-port", type=positive_int, default=14551, help="first daemon's MAVLink UDP port")
     p.add_argument("--json", metavar="FILE")
     p.set_defaults(func=cmd_demo)
+
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from mcop_edge.service.demo import DemoError, run_demo

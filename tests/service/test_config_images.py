@@ -70,7 +70,7 @@ def test_wrong_types_are_refused_by_name_in_every_source(tmp_path):
             load_config(str(f), env={})
     for env, message in (({"MCOP_EDGE_SPINNING": "maybe"}, "MCOP_EDGE_SPINNING must be true or false"),
                          ({"MCOP_EDGE_DEADLINE_MS": "nan"}, "MCOP_EDGE_DEADLINE_MS must be a finite number"),
-                         ({"MCOP_EDGE_ORIGIN": "1,2"}, "MCOP_EDGE_ORIGIN must be 3 comma-separated")):
+                         ({"MCOP_EDGE_ORIGIN": "1,2"}, "MCOP_EDGE_ORIGIN must have 3 items")):
         with pytest.raises(ConfigError, match=message):
             load_config(None, env=env)
 

@@ -36,6 +36,14 @@ def wait_for(predicate, timeout: float = 10.0) -> None:
     raise AssertionError("condition not met in time")
 
 
+def has_pose(source: MavlinkPoseSource) -> bool:
+    try:
+        source.pose_at()
+        return True
+    except PoseUnavailable:
+        return False
+
+
 @pytest.mark.parametrize("use_origin", [True, False])
 def test_pose_follows_the_simulated_orbit_and_link_loss_is_detected(use_origin):
     port = free_udp_port()
@@ -44,14 +52,7 @@ def test_pose_follows_the_simulated_orbit_and_link_loss_is_detected(use_origin):
     sim = start_sim(port, "--trajectory", "orbit", "--radius", "30", "--speed", "6", "--altitude", "55",
                     "--center", "10,-5", "--rate", "5")
     try:
-        def ready():
-            try:
-                source.pose_at()
-                return True
-            except PoseUnavailable:
-                return False
-
-        wait_for(ready)
+        wait_for(lambda: has_pose(source))
         time.sleep(2.0)
         status = source.status()
         assert status["link"] and status["position_source"] == ("GLOBAL_POSITION_INT" if use_origin
@@ -78,3 +79,23 @@ def test_pose_follows_the_simulated_orbit_and_link_loss_is_detected(use_origin):
         sim.kill()
         source.close()
 
+
+
+def test_a_4_hz_autopilot_keeps_the_daemon_ready():
+    """Regression: the newest pose was refused 0.2 s after it came, so with an autopilot streaming at
+    4 Hz a fifth of the polls found no pose, though the pose is stale only after `stale_s` (1 s)."""
+    port = free_udp_port()
+    source = MavlinkPoseSource(MavlinkConfig(f"udpin:127.0.0.1:{port}", origin=ORIGIN, rate_hz=4.0,
+                                             stale_s=1.0)).start()
+    sim = start_sim(port, "--trajectory", "hover", "--altitude", "55", "--rate", "4")
+    try:
+        wait_for(lambda: has_pose(source))
+        polls = []
+        for _ in range(60):  # 3 s of polls, every 50 ms: all phases of the 250 ms sample period
+            polls.append(has_pose(source))
+            time.sleep(0.05)
+        assert all(polls), f"{polls.count(False)} of {len(polls)} polls found no pose"
+        assert 2.0 < source.status()["messages"]["ATTITUDE"] / 4.0 < 8.0  # it did stream at about 4 Hz
+    finally:
+        sim.kill()
+        source.close()
