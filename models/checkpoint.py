@@ -1,8 +1,14 @@
-"""Checkpoints with the configuration inside: save, load, and rebuild the model from a file alone."""
+"""Checkpoints with the configuration inside: save, load, and rebuild the model from a file alone.
+
+A checkpoint is read with `torch.load(weights_only=True)`: only tensors, containers and plain
+values unpickle (PyTorch's allow-list), so a checkpoint from elsewhere cannot run code. Ours hold
+nothing else (the configuration is a plain dict).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from pathlib import Path
 
 import torch
@@ -47,7 +53,10 @@ def read_checkpoint(path: str | Path) -> dict:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} not found")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:  # an object outside the allow-list, or not a pickle at all
+        raise CheckpointError(f"checkpoint {path} cannot be read safely (weights only): "
+                              f"{str(e).splitlines()[0][:300]}") from None
     except Exception as e:  # torch raises several types for a damaged file
         raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:

@@ -25,6 +25,7 @@ BITMAP, INDICES = 0, 1
 MAX_GRID_CELLS = 1 << 20  # default bound on Y·X a decoder accepts (the paper preset has 250² = 62,500)
 MAX_CHANNELS = 4096
 FINGERPRINT_BYTES = 16
+MAX_VALUE = 65504.0  # |value| of any blob, fp16 or int8: the fp16 range (the features are far smaller)
 
 _BLOB_HEADER = struct.Struct("<4sBBBBHHQHHHHI")  # 32 bytes, see docs/PROTOCOL.md
 _REQUEST_HEADER = struct.Struct("<4sBBHQ4d16sHHI")  # 72 bytes
@@ -86,8 +87,9 @@ def encode_blob(features: np.ndarray, cells: np.ndarray, sender: int, receiver: 
     _check_time(time_us)
     if not (1 <= C <= MAX_CHANNELS and 1 <= Y < 65536 and 1 <= X < 65536):
         raise ValueError(f"grid {Y}×{X}×{C} does not fit the header")
-    if not np.all(np.isfinite(features[:, cells])):
-        raise ValueError("features to send contain NaN or infinity")
+    sent = features[:, cells]
+    if not np.all(np.isfinite(sent)) or (sent.size and np.abs(sent).max() > MAX_VALUE):
+        raise ValueError(f"features to send must be finite and within ±{MAX_VALUE:g}")
     index = np.flatnonzero(cells)  # ascending
     n = index.size
     bitmap_bytes = (Y * X + 7) // 8
@@ -133,8 +135,9 @@ def decode_blob(data: bytes, max_cells: int = MAX_GRID_CELLS, expect: tuple[int,
     if dtype == "int8":
         scale = np.frombuffer(data, "<f4", C, off).astype(np.float32)
         off += 4 * C
-        if not np.all(np.isfinite(scale)) or np.any(scale < 0):
-            raise CodecError("int8 scales must be finite and non-negative")
+        if not np.all(np.isfinite(scale)) or np.any(scale < 0) or np.any(scale * 127.0 > MAX_VALUE):
+            raise CodecError(f"int8 scales must be non-negative and keep values within ±{MAX_VALUE:g} "
+                             f"(scale ≤ {MAX_VALUE / 127:.1f})")
     if encoding == BITMAP:
         cells = _bitmap(data, off, Y * X, "bitmap")
         if int(cells.sum()) != n:

@@ -10,6 +10,8 @@ import numpy as np
 
 MAX_IMAGE_BYTES = 20 * 1024 * 1024
 MAX_IMAGE_PIXELS = 40_000_000  # ~ 8K × 5K
+ASPECT_TOLERANCE = 1.1  # an image's W / H within this factor of its camera's
+MAX_RESIZE_FACTOR = 8  # fit_to_model never makes an image more than 8× the model's pixels
 
 
 class ImageError(ValueError):
@@ -20,8 +22,11 @@ class ImageTooLarge(ImageError):
     """An image over the byte or pixel limit."""
 
 
-def decode_image(data: bytes, max_bytes: int = MAX_IMAGE_BYTES, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
-    """JPEG / PNG bytes → RGB uint8 [H, W, 3]."""
+def decode_image(data: bytes, max_bytes: int = MAX_IMAGE_BYTES, max_pixels: int = MAX_IMAGE_PIXELS,
+                 aspect: float | None = None) -> np.ndarray:
+    """JPEG / PNG bytes → RGB uint8 [H, W, 3]. With `aspect` (the camera's W / H), an image whose
+    aspect ratio is more than ASPECT_TOLERANCE away is refused, before it is decoded when its header
+    says so (a 1 × 1,000,000 PNG would otherwise be resized to gigabytes)."""
     if not data:
         raise ImageError("empty image")
     if len(data) > max_bytes:
@@ -29,15 +34,25 @@ def decode_image(data: bytes, max_bytes: int = MAX_IMAGE_BYTES, max_pixels: int 
     head = bytes(data[:8])
     if not (head.startswith(b"\xff\xd8\xff") or head.startswith(b"\x89PNG\r\n\x1a\n")):
         raise ImageError("not a JPEG or PNG image")
-    size = _declared_pixels(bytes(data))
-    if size is not None and size > max_pixels:
-        raise ImageTooLarge(f"image of {size:,} pixels exceeds the limit of {max_pixels:,}")
+    size = declared_size(bytes(data))
+    if size is not None:
+        _check_size(size, max_pixels, aspect)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ImageError("the image data is corrupt or truncated")
-    if img.shape[0] * img.shape[1] > max_pixels:
-        raise ImageTooLarge(f"image of {img.shape[1]}×{img.shape[0]} pixels exceeds the limit of {max_pixels:,}")
+    _check_size((img.shape[1], img.shape[0]), max_pixels, aspect)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _check_size(size: tuple[int, int], max_pixels: int, aspect: float | None) -> None:
+    w, h = size
+    if w < 1 or h < 1:
+        raise ImageError(f"image of {w}×{h} pixels")
+    if w * h > max_pixels:
+        raise ImageTooLarge(f"image of {w}×{h} pixels exceeds the limit of {max_pixels:,}")
+    if aspect is not None and not 1 / ASPECT_TOLERANCE <= (w / h) / aspect <= ASPECT_TOLERANCE:
+        raise ImageError(f"a {w}×{h} image; the camera's aspect ratio is {aspect:.3f} (W / H) and the image's must "
+                         f"be within {100 * (ASPECT_TOLERANCE - 1):.0f} % of it")
 
 
 def fit_to_model(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -46,6 +61,9 @@ def fit_to_model(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tup
     W, H = size
     h, w = image.shape[:2]
     s = max(W / w, H / h)
+    if (w * s) * (h * s) > MAX_RESIZE_FACTOR * W * H:
+        raise ImageError(f"a {w}×{h} image would be resized to {w * s:.0f}×{h * s:.0f} to cover the model's {W}×{H}; "
+                         "its aspect ratio is too far from the model's")
     if not np.isclose(s, 1.0) or (w, h) != (W, H):
         nw, nh = max(W, int(round(w * s))), max(H, int(round(h * s)))
         sx, sy = nw / w, nh / h
@@ -74,10 +92,10 @@ def encode_png(rgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _declared_pixels(data: bytes) -> int | None:
-    """Width × height from a PNG IHDR or a JPEG SOF header, before decoding (decompression bombs)."""
+def declared_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG IHDR or a JPEG SOF header, before decoding (decompression bombs)."""
     if data.startswith(b"\x89PNG") and len(data) >= 24:
-        return int.from_bytes(data[16:20], "big") * int.from_bytes(data[20:24], "big")
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
     i = 2
     while i + 9 < len(data):
         if data[i] != 0xFF:
@@ -85,6 +103,6 @@ def _declared_pixels(data: bytes) -> int | None:
         marker = data[i + 1]
         seg = int.from_bytes(data[i + 2:i + 4], "big")
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            return int.from_bytes(data[i + 5:i + 7], "big") * int.from_bytes(data[i + 7:i + 9], "big")
+            return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
         i += 2 + seg
     return None

@@ -137,7 +137,10 @@ def parse_manifest(raw: dict, source: str = MANIFEST_FILE) -> Manifest:
 
 
 def _graph(spec: dict, where: str) -> GraphSpec:
-    return GraphSpec(file=str(spec["file"]), sha256=str(spec["sha256"]), bytes=int(spec["bytes"]),
+    file = str(spec["file"])
+    if "/" in file or "\\" in file or file in ("", ".", "..") or file.startswith("~"):
+        raise ModelError(f"{where}: graph file {file!r} must be a plain file name inside the model folder")
+    return GraphSpec(file=file, sha256=str(spec["sha256"]), bytes=int(spec["bytes"]),
                      inputs=tuple(_tensor(t, f"{where}.inputs") for t in spec["inputs"]),
                      outputs=tuple(_tensor(t, f"{where}.outputs") for t in spec["outputs"]))
 

@@ -151,10 +151,16 @@ class Node:
     def answer(self, frame: Frame | None, message: bytes) -> bytes | None:
         """The MBEV blob of `frame` for a peer's request message; None when `frame` is missing or
         further than `frame_tolerance_ms` from the request's time."""
-        request = self.read_request(message)
-        if frame is None or abs(frame.time_us - request.time_us) > self.cfg.frame_tolerance_ms * 1e3:
+        return self.reply(frame, self.read_request(message))
+
+    def reply(self, frame: Frame | None, request: codec.Request) -> bytes | None:
+        """`answer` for a request already read."""
+        if frame is None or not self.close_in_time(frame.time_us, request.time_us):
             return None
         return self.blob(frame, request)
+
+    def close_in_time(self, a_us: int, b_us: int) -> bool:
+        return abs(a_us - b_us) <= self.cfg.frame_tolerance_ms * 1e3
 
     def blob(self, frame: Frame, request: codec.Request, value_dtype: str | None = None) -> bytes:
         """The MBEV blob of `frame` for a decoded request."""
@@ -180,13 +186,22 @@ class Node:
         return codec.encode_blob(feats * cells[None], cells, self.cfg.uav_id, request.ego, frame.time_us,
                                  value_dtype or self.cfg.value_dtype)
 
-    def absorb(self, blobs: Sequence[bytes]) -> Absorbed:
+    def absorb(self, blobs: Sequence[bytes], frame: Frame | None = None,
+               senders: Sequence[int | None] | None = None) -> Absorbed:
         """The peers' blobs → the masked mean of their features. A blob that does not decode, is
-        for another grid or addressed to another UAV is left out and reported, not raised."""
+        for another grid, is addressed to another UAV, comes from another sender than `senders`
+        expects (None: any), or, with `frame`, is for a frame further than `frame_tolerance_ms`
+        from it, is left out and reported, not raised."""
         feats, cells, reports = [], [], []
-        for data in blobs:
+        for i, data in enumerate(blobs):
             try:
                 blob = read_blob(data, self.manifest, self.cfg.uav_id)
+                expected = senders[i] if senders is not None else None
+                if expected is not None and blob.sender != expected:
+                    raise MessageError(f"blob is from UAV {blob.sender}; this peer is UAV {expected}")
+                if frame is not None and not self.close_in_time(blob.time_us, frame.time_us):
+                    raise MessageError(f"blob is for a frame {(blob.time_us - frame.time_us) / 1e3:+.0f} ms from the "
+                                       "request's")
             except MessageError as e:
                 reports.append(BlobReport(len(data), error=str(e)))
                 continue

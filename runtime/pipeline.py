@@ -28,8 +28,9 @@ def exchange(nodes: list[Node], frames: list[Frame], collaborate: bool = True) -
     absorbed = []
     for k, ego in enumerate(nodes):
         message = ego.ask(frames[k])
-        blobs = [nodes[j].answer(frames[j], message) for j in range(len(nodes)) if j != k] if collaborate else []
-        absorbed.append(ego.absorb(blobs))
+        peers = [j for j in range(len(nodes)) if j != k] if collaborate else []
+        blobs = [nodes[j].answer(frames[j], message) for j in peers]
+        absorbed.append(ego.absorb(blobs, frames[k], [nodes[j].cfg.uav_id for j in peers]))
     return absorbed
 
 

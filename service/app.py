@@ -1,5 +1,6 @@
 """The HTTP face of `mcop-edge serve` (docs/ARCHITECTURE.md §6): `create_app(cfg)` builds a FastAPI
-app around a `Daemon` (service/daemon.py). Each route parses its request, calls the daemon and
+app around a `Daemon` (service/daemon.py). Each route is admitted (service/admission.py), checks
+who calls, reads its request within hard limits (service/http_input.py), calls the daemon and
 renders the result. Every error is a JSON `{"error", "detail"}`: the daemon's and the node's typed
 errors map to 4xx/503 through `ERRORS`, 500 is left for a bug, and the daemon keeps serving.
 """
@@ -8,27 +9,29 @@ from __future__ import annotations
 
 import json
 import time
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 
 from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import mcop_edge
 from mcop_edge.runtime.images import ImageError, ImageTooLarge
 from mcop_edge.runtime.node import MessageError, WrongGrid, WrongModel
 
+from .admission import Door, Overloaded
 from .config import ServeConfig
-from .daemon import Daemon, NoGimbal, NoPose, Prediction, WrongCameraCount
-from .peers import BLOB_TYPE, HMAC_HEADER, REQUEST_TYPE, sign, verify
+from .daemon import Daemon, NoGimbal, NoPose, Prediction, ReplayedRequest, StaleRequest, WrongCameraCount
+from .http_input import ApiError, authorize, form_parts, nonce_of, read_body, time_of
+from .peers import BLOB_TYPE, HMAC_HEADER, REQUEST_TYPE, sign_answer, verify_request
 from .pose_field import BadPose
+from .prometheus import CONTENT_TYPE
 from .responses import FORMATS, prediction_body
 
-MAX_REQUEST_BYTES = 1 << 20  # of a peer's request message
-MAX_FIELD_BYTES = 64 * 1024  # of a text field of an upload (pose, format, timestamp_us, collaborate)
-MAX_FILES, MAX_FIELDS = 16, 32
+ENDPOINTS = ("/healthz", "/readyz", "/v1/info", "/metrics", "/v1/frame", "/predict", "/v1/collab/request")
+RETRY_AFTER_S = 1
 
 # the typed errors from below → (HTTP status, "error"); a subclass's entry wins over its base's
 ERRORS: dict[type[Exception], tuple[int, str]] = {
@@ -41,14 +44,9 @@ ERRORS: dict[type[Exception], tuple[int, str]] = {
     MessageError: (400, "bad request message"),
     WrongModel: (409, "wrong fingerprint"),
     WrongGrid: (409, "wrong grid"),
+    StaleRequest: (409, "stale request"),
+    ReplayedRequest: (409, "replayed request"),
 }
-
-
-class ApiError(Exception):
-    """An error of the HTTP request itself (its headers, body or fields)."""
-
-    def __init__(self, status: int, error: str, detail: str = "") -> None:
-        self.status, self.error, self.detail = status, error, detail
 
 
 def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
@@ -66,15 +64,18 @@ def create_app(cfg: ServeConfig, daemon: Daemon | None = None) -> FastAPI:
     app = FastAPI(title="mcop-edge", version=mcop_edge.__version__, lifespan=lifespan,
                   description="One UAV of a swarm: 3D semantic occupancy from its cameras, with its peers' help.")
     app.state.daemon = daemon
-    for add in (_error_handlers, _status_routes, _frame_routes, _collab_routes):
+    door = Door({"frame": cfg.slots + cfg.queue, "collab": cfg.collab_concurrency})
+    for add in (_error_handlers, _status_routes):
         add(app, daemon)
+    for add in (_frame_routes, _collab_routes):
+        add(app, daemon, door)
     return app
 
 
 def _error_handlers(app: FastAPI, daemon: Daemon) -> None:
-    def reply(request: Request, status: int, error: str, detail: str) -> JSONResponse:
-        daemon.metrics.inc("mcop_requests_total", endpoint=request.url.path, status=status)
-        return JSONResponse({"error": error, "detail": detail}, status_code=status)
+    def reply(request: Request, status: int, error: str, detail: str, headers: dict | None = None) -> JSONResponse:
+        _count(daemon, request.url.path, status)
+        return JSONResponse({"error": error, "detail": detail}, status_code=status, headers=headers)
 
     async def typed(request: Request, e: Exception):
         status, error = next(ERRORS[t] for t in type(e).__mro__ if t in ERRORS)
@@ -82,6 +83,12 @@ def _error_handlers(app: FastAPI, daemon: Daemon) -> None:
 
     for kind in ERRORS:
         app.add_exception_handler(kind, typed)
+
+    @app.exception_handler(Overloaded)
+    async def overloaded(request: Request, e: Overloaded):
+        daemon.metrics.shed.labels(e.kind, e.reason).inc()
+        return reply(request, 503, "overloaded" if e.reason != "superseded" else "superseded", str(e),
+                     {"Retry-After": str(RETRY_AFTER_S)})
 
     @app.exception_handler(ApiError)
     async def api_error(request: Request, e: ApiError):
@@ -116,33 +123,38 @@ def _status_routes(app: FastAPI, daemon: Daemon) -> None:
     def info():
         return daemon.info()
 
-    @app.get("/metrics", response_class=PlainTextResponse)
+    @app.get("/metrics")
     def metrics():
-        return PlainTextResponse(daemon.metrics_text(), media_type="text/plain; version=0.0.4")
+        return Response(daemon.metrics_text(), media_type=CONTENT_TYPE)
 
 
-def _frame_routes(app: FastAPI, daemon: Daemon) -> None:
+def _frame_routes(app: FastAPI, daemon: Daemon, door: Door) -> None:
     cfg = daemon.cfg
 
     @app.post("/v1/frame")
     async def frame(request: Request):
-        images, fields = await form_parts(request, cfg)
-        f, ms = await run_in_threadpool(daemon.encode, images, fields.get("pose"), time_of(fields))
-        _ok(daemon, "/v1/frame")
+        with _admitted(daemon, door, "frame"):
+            authorize(request, cfg)
+            images, fields = await form_parts(request, cfg, len(cfg.cameras))
+            t = time_of(fields, cfg.clock_window_s)
+            f, ms = await run_in_threadpool(daemon.frame, images, fields.get("pose"), t)
+        _count(daemon, "/v1/frame", 200)
         return {"uav_id": cfg.uav_id, "timestamp_us": f.time_us, "support_cells": int(f.state.support.sum()),
                 "request_cells": int(f.state.request.sum()), "latency_ms": _rounded(ms)}
 
     @app.post("/predict")
     async def predict(request: Request):
         started = time.perf_counter()
-        images, fields = await form_parts(request, cfg)
-        fmt = fields.get("format", "json")
-        if fmt not in FORMATS:
-            raise ApiError(400, "bad format", f"format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-        collaborate = fields.get("collaborate", "true").lower() not in ("0", "false", "no", "off")
-        p = await run_in_threadpool(daemon.predict, images, fields.get("pose"), time_of(fields), collaborate,
-                                    started)
-        _ok(daemon, "/predict")
+        with _admitted(daemon, door, "frame"):
+            authorize(request, cfg)
+            images, fields = await form_parts(request, cfg, len(cfg.cameras))
+            fmt = fields.get("format", "json")
+            if fmt not in FORMATS:
+                raise ApiError(400, "bad format", f"format must be one of {', '.join(FORMATS)}, got {fmt[:20]!r}")
+            collaborate = fields.get("collaborate", "true").lower() not in ("0", "false", "no", "off")
+            t = time_of(fields, cfg.clock_window_s)
+            p = await run_in_threadpool(daemon.predict, images, fields.get("pose"), t, collaborate, started)
+        _count(daemon, "/predict", 200)
         summary = _summary(cfg.uav_id, p)
         body, media = prediction_body(fmt, summary, p.outputs["labels"], p.outputs["confidence"], p.absorbed.mask,
                                       p.frame.state.request, p.frame.state.support)
@@ -156,68 +168,39 @@ def _summary(uav_id: int, p: Prediction) -> dict:
             "latency_ms": _rounded(p.latency_ms)}
 
 
-def _collab_routes(app: FastAPI, daemon: Daemon) -> None:
+def _collab_routes(app: FastAPI, daemon: Daemon, door: Door) -> None:
     key = daemon.cfg.swarm_key
 
     @app.post("/v1/collab/request")
     async def collab_request(request: Request):
-        if request.headers.get("content-type", "").split(";")[0] != REQUEST_TYPE:
-            raise ApiError(415, "unsupported media type", f"send {REQUEST_TYPE}")
-        body = await request.body()
-        if len(body) > MAX_REQUEST_BYTES:
-            raise ApiError(413, "request message too large", f"{len(body):,} bytes")
-        if not verify(key, body, request.headers.get(HMAC_HEADER)):
-            raise ApiError(401, "bad swarm key", f"missing or wrong {HMAC_HEADER}")
-        blob = await run_in_threadpool(daemon.answer, body)
-        _ok(daemon, "/v1/collab/request")
+        with _admitted(daemon, door, "collab"):
+            if request.headers.get("content-type", "").split(";")[0] != REQUEST_TYPE:
+                raise ApiError(415, "unsupported media type", f"send {REQUEST_TYPE}")
+            nonce = nonce_of(request)
+            body = await read_body(request)
+            if not verify_request(key, nonce, body, request.headers.get(HMAC_HEADER)):
+                raise ApiError(401, "bad swarm key", f"missing or wrong {HMAC_HEADER}")
+            blob = await run_in_threadpool(daemon.answer, body, nonce)
+        _count(daemon, "/v1/collab/request", 200 if blob else 204)
         if blob is None:
             return Response(status_code=204)
-        return Response(blob, media_type=BLOB_TYPE, headers=sign(key, blob))
+        return Response(blob, media_type=BLOB_TYPE, headers=sign_answer(key, nonce, body, blob))
 
 
-async def form_parts(request: Request, cfg: ServeConfig) -> tuple[list[bytes], dict[str, str]]:
-    """The multipart upload: image files (each at most `max_upload_mb`) and short text fields."""
-    limit = int(cfg.max_upload_mb * 1e6)
-    length = request.headers.get("content-length")
-    # an absurd body is refused before reading it (the client may see the connection close);
-    # a merely oversized image is read up to the limit and answered with a proper 413 below
-    if length and length.isdigit() and int(length) > 8 * limit + MAX_REQUEST_BYTES:
-        raise ApiError(413, "upload too large", f"{int(length):,} bytes; the limit is {cfg.max_upload_mb} MB "
-                                                "per image")
-    if not request.headers.get("content-type", "").startswith("multipart/form-data"):
-        raise ApiError(415, "expected multipart/form-data", "send images as `-F images=@cam0.jpg`")
-    try:
-        form = await request.form(max_files=MAX_FILES, max_fields=MAX_FIELDS, max_part_size=MAX_FIELD_BYTES)
-    except StarletteHTTPException as e:  # starlette's multipart parser refused the body
-        raise ApiError(400, "bad multipart body", str(e.detail)) from None
-    images, fields = [], {}
-    for key, value in form.multi_items():
-        if key == "images":
-            if isinstance(value, str):
-                raise ApiError(400, "bad image", "`images` must be files")
-            data = await value.read(limit + 1)  # never more than the limit in memory
-            if len(data) > limit:
-                raise ApiError(413, "upload too large", f"an image of {len(data):,} bytes; limit {limit:,}")
-            images.append(data)
-        elif isinstance(value, str):
-            fields[key] = value
-    if not images:
-        raise ApiError(400, "no images", "send one `images` file per camera")
-    return images, fields
+@contextmanager
+def _admitted(daemon: Daemon, door: Door, kind: str):
+    """Through the door (Overloaded when it is full), counted in flight."""
+    with door.enter(kind):
+        gauge = daemon.metrics.in_flight.labels(kind)
+        gauge.inc()
+        try:
+            yield
+        finally:
+            gauge.dec()
 
 
-def time_of(fields: dict) -> int:
-    """`timestamp_us` of the form, or now."""
-    text = fields.get("timestamp_us")
-    if text is None:
-        return int(time.time() * 1e6)
-    if not (text.isascii() and text.isdigit()) or int(text) >= 2**63:
-        raise ApiError(400, "bad timestamp_us", f"must be microseconds since the epoch, got {text[:40]!r}")
-    return int(text)
-
-
-def _ok(daemon: Daemon, path: str) -> None:
-    daemon.metrics.inc("mcop_requests_total", endpoint=path, status=200)
+def _count(daemon: Daemon, path: str, status: int) -> None:
+    daemon.metrics.requests.labels(path if path in ENDPOINTS else "other", str(status)).inc()
 
 
 def _rounded(ms: dict[str, float]) -> dict[str, float]:

@@ -39,15 +39,13 @@ def run(a: argparse.Namespace) -> dict:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     procs, logs = [], []
-    extra = [f'thread_pool = "{a.thread_pool}"', f"spinning = {'false' if a.no_spinning else 'true'}",
-             f"providers = {json.dumps(a.providers)}", "frame_tolerance_ms = 1e9"]
+    extra = {"thread_pool": a.thread_pool, "spinning": not a.no_spinning, "providers": a.providers,
+             "frame_tolerance_ms": 1e9}
     try:
         for k, u in enumerate(frames):
             peers = [x for j, x in enumerate(urls) if j != k] if k == 0 else []
             cfg = out / f"uav{k + 1}.toml"
-            toml = daemon_toml(k + 1, ports[k], a.models, peers, None, u.cameras, threads=a.threads)
-            head, _, cams = toml.partition("\n[[cameras]]")
-            cfg.write_text(head.rstrip("\n") + "\n" + "\n".join(extra) + "\n\n[[cameras]]" + cams)
+            cfg.write_text(daemon_toml(k + 1, ports[k], a.models, peers, None, u.cameras, threads=a.threads, **extra))
             logs.append((out / f"uav{k + 1}.log").open("w"))
             procs.append(subprocess.Popen([sys.executable, "-m", "mcop_edge.service.cli", "serve", "--config",
                                            str(cfg)], stdout=logs[-1], stderr=subprocess.STDOUT,

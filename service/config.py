@@ -30,6 +30,7 @@ from mcop_edge.runtime.blob_size import EMPTY_BLOB_BYTES, VALUE_DTYPES
 from mcop_edge.runtime.pose import Camera
 from mcop_edge.runtime.providers import THREAD_POOLS
 
+from .peers import Peer
 from .settings import SettingError, check_choices, from_env, setting, values_of
 
 if sys.version_info >= (3, 11):
@@ -102,11 +103,22 @@ class ServeConfig:
     deadline_ms: float = setting(150.0, "/predict waits this long for all peers together")
     frame_tolerance_ms: float = setting(1000.0, "answer a peer from the latest frame if it is this close to the "
                                                 "request's time, else 204")
-    swarm_key: str | None = setting(None, "shared secret: HMAC-SHA256 on collaboration messages", metavar="KEY")
+    swarm_key: str | None = setting(None, "shared secret: HMAC-SHA256 on collaboration messages (file or "
+                                          "environment only, never a flag)", flag=False)
+    swarm_key_file: str | None = setting(None, "file holding the swarm key", metavar="FILE")
+    api_token: str | None = setting(None, "bearer token for /v1/frame and /predict; without one they answer "
+                                          "loopback clients only (file or environment only)", flag=False)
+    api_token_file: str | None = setting(None, "file holding the API token", metavar="FILE")
+    clock_window_s: float = setting(10.0, "an upload's timestamp_us and a peer's request time must be within this "
+                                          "of the daemon's clock")
     value_dtype: str = setting("fp16", "values of the blobs this UAV sends", choices=VALUE_DTYPES)
     byte_budget: int | None = setting(None, "asked of the peers per blob: they keep their highest-quality cells "
                                             f"until the blob fits (at least {EMPTY_BLOB_BYTES})", metavar="BYTES")
     max_upload_mb: float = setting(20.0, "largest image accepted, MB")
+    slots: int = setting(1, "inference slots: frames whose graphs run at once")
+    queue: int = setting(2, "frame requests admitted beyond the slots, waiting; more get 503")
+    queue_wait_s: float = setting(1.0, "a waiting frame request gets 503 after this")
+    collab_concurrency: int = setting(4, "peer requests answered at once; more get 503")
     threads: int = setting(0, "onnxruntime intra-op threads (0: one per physical core)")
     thread_pool: str = setting("shared", "shared: the three graphs on one onnxruntime pool; per_session: a pool "
                                          "per graph", choices=THREAD_POOLS)
@@ -126,17 +138,26 @@ class ServeConfig:
             raise ConfigError(f"uav_id must be in 0..65535, got {self.uav_id}")
         if not 0 < self.port < 65536:
             raise ConfigError(f"port must be in 1..65535, got {self.port}")
-        for name in ("deadline_ms", "frame_tolerance_ms", "max_upload_mb", "pose_stale_s"):
+        for name in ("deadline_ms", "frame_tolerance_ms", "max_upload_mb", "pose_stale_s", "clock_window_s",
+                     "queue_wait_s", "slots", "collab_concurrency"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.queue < 0:
+            raise ConfigError(f"queue must be 0 or more, got {self.queue}")
+        for name in ("swarm_key", "api_token"):
+            if getattr(self, name) is not None and getattr(self, f"{name}_file") is not None:
+                raise ConfigError(f"give {name} or {name}_file, not both")
+            if getattr(self, name) == "":
+                raise ConfigError(f"{name} must not be empty")
         if self.threads < 0:
             raise ConfigError(f"threads must be 0 (one per physical core) or more, got {self.threads}")
         if self.byte_budget is not None and self.byte_budget < EMPTY_BLOB_BYTES:
             raise ConfigError(f"byte_budget must be at least {EMPTY_BLOB_BYTES} bytes (an empty blob), "
                               f"got {self.byte_budget}")
         for p in self.peers:
-            if not p.startswith(("http://", "https://")):
-                raise ConfigError(f"peer {p!r} is not an http(s) URL")
+            url = Peer.parse(p).url
+            if not url.startswith(("http://", "https://")):
+                raise ConfigError(f"peer {p!r} is not an http(s) URL (optionally after a UAV id: 2=http://...)")
         if not self.providers:
             raise ConfigError("at least one execution provider is needed")
         if not self.cameras:
@@ -155,7 +176,22 @@ def load_config(path: str | None = None, env: dict[str, str] | None = None, **fl
         raise ConfigError(str(e)) from None
     if values.get("cameras") is not None:
         values["cameras"] = tuple(_camera(c, i) for i, c in enumerate(values["cameras"]))
+    for name in ("swarm_key", "api_token"):  # a secret from its file
+        path = values.get(f"{name}_file")
+        if path and values.get(name) is None:
+            values[name] = _read_secret(path, name)
+            values[f"{name}_file"] = None
     return ServeConfig(**values)
+
+
+def _read_secret(path: str, name: str) -> str:
+    try:
+        text = Path(path).read_text().strip()
+    except OSError as e:
+        raise ConfigError(f"cannot read {name}_file {path}: {e.strerror or e}") from None
+    if not text:
+        raise ConfigError(f"{name}_file {path} is empty")
+    return text
 
 
 def _read_toml(path: str) -> dict:

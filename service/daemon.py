@@ -23,10 +23,12 @@ from mcop_edge.runtime.node import Absorbed, Frame, Node, NodeConfig
 from mcop_edge.runtime.pose import Camera, VehiclePose, gimbal_body_from_camera, rig_ego_to_pixel
 from mcop_edge.runtime.pose_buffer import PoseUnavailable
 
+from .admission import Slots
 from .config import CameraConfig, ServeConfig
 from .peers import PeerClient
-from .pose_field import parse_pose
-from .prometheus import Metrics
+from .pose_field import BadPose, parse_pose, position_out_of_range
+from .prometheus import DaemonMetrics
+from .replay import ReplayGuard
 
 
 class NoPose(LookupError):
@@ -39,6 +41,14 @@ class NoGimbal(LookupError):
 
 class WrongCameraCount(ValueError):
     """Another number of images than the model has cameras."""
+
+
+class StaleRequest(ValueError):
+    """A peer's request for a frame time too far from this daemon's clock (replayed, or clocks apart)."""
+
+
+class ReplayedRequest(ValueError):
+    """A peer's request whose nonce was already answered."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +73,9 @@ class Daemon:
         self.lock = threading.Lock()
         self.peers = PeerClient(cfg.peers, cfg.swarm_key)
         self.started = time.time()
-        self.metrics = _metrics()
+        self.metrics = DaemonMetrics()
+        self.slots = Slots(cfg.slots, cfg.queue_wait_s)
+        self.replays = ReplayGuard(2 * cfg.clock_window_s)
 
     def load(self) -> None:
         """The model (ModelError if it does not fit the configuration), then the MAVLink reader."""
@@ -87,15 +99,22 @@ class Daemon:
         self.peers.close()
 
     # ---- a frame ----------------------------------------------------------------------------------
+    def frame(self, uploads: list[bytes], pose_json: str | None, time_us: int) -> tuple[Frame, dict[str, float]]:
+        """/v1/frame: `encode` in a slot; a newer frame supersedes this one while it waits."""
+        with self.slots.hold("frame", latest_wins=True):
+            return self.encode(uploads, pose_json, time_us)
+
     def encode(self, uploads: list[bytes], pose_json: str | None, time_us: int) -> tuple[Frame, dict[str, float]]:
         """Decode, pose, the encoder and mask graphs; the frame becomes the latest unless a newer one is."""
         images, Ks = self.decode(uploads)
         pose = self.pose_for(pose_json, time_us)
         e2p = rig_ego_to_pixel(pose, [Camera(K, self.mount(cc, pose)) for K, cc in zip(Ks, self.cfg.cameras)])
+        if not np.all(np.isfinite(e2p)):
+            raise BadPose("the pose and the camera mounts give a projection with NaN or infinity")
         t0 = time.perf_counter()
         frame = self.node.encode(images, e2p, pose.world_from_ego(), pose.altitude, time_us)
         ms = {"encode_and_mask": (time.perf_counter() - t0) * 1e3}
-        self.metrics.observe("mcop_stage_seconds", ms["encode_and_mask"] / 1e3, stage="encode_and_mask")
+        self.metrics.stage.labels("encode_and_mask").observe(ms["encode_and_mask"] / 1e3)
         with self.lock:
             if self.latest is None or self.latest.time_us <= time_us:
                 self.latest = frame
@@ -103,29 +122,33 @@ class Daemon:
 
     def predict(self, uploads: list[bytes], pose_json: str | None, time_us: int, collaborate: bool,
                 started: float) -> Prediction:
-        """encode → ask the peers → absorb → fuse; `started` (perf_counter) is when the request came."""
-        frame, ms = self.encode(uploads, pose_json, time_us)
-        report: list[dict] = []
-        if collaborate and self.cfg.peers:
+        """encode → ask the peers → absorb → fuse, in one slot; `started` (perf_counter) is when the
+        request came."""
+        with self.slots.hold("predict"):
+            frame, ms = self.encode(uploads, pose_json, time_us)
+            report: list[dict] = []
+            if collaborate and self.cfg.peers:
+                t0 = time.perf_counter()
+                absorbed, report = self.gather(frame)
+                ms["peers"] = (time.perf_counter() - t0) * 1e3
+            else:
+                absorbed = self.node.alone()
             t0 = time.perf_counter()
-            absorbed, report = self.gather(frame)
-            ms["peers"] = (time.perf_counter() - t0) * 1e3
-        else:
-            absorbed = self.node.alone()
-        t0 = time.perf_counter()
-        outputs = self.node.fuse(frame, absorbed)
-        ms["fuse"] = (time.perf_counter() - t0) * 1e3
+            outputs = self.node.fuse(frame, absorbed)
+            ms["fuse"] = (time.perf_counter() - t0) * 1e3
         ms["total"] = (time.perf_counter() - started) * 1e3
         for k in ("fuse", "total"):
-            self.metrics.observe("mcop_stage_seconds", ms[k] / 1e3, stage=k)
+            self.metrics.stage.labels(k).observe(ms[k] / 1e3)
         return Prediction(frame, absorbed, report, outputs, collaborate, ms)
 
     def gather(self, frame: Frame) -> tuple[Absorbed, list[dict]]:
         """Ask every peer for the requested cells at once; what they sent and a report per peer."""
         t0 = time.perf_counter()
         answers = self.peers.ask_all(self.node.ask(frame), self.cfg.deadline_ms / 1e3)
-        self.metrics.observe("mcop_stage_seconds", time.perf_counter() - t0, stage="peers")
-        absorbed = self.node.absorb([a.blob for a in answers if a.status == "ok"])
+        self.metrics.stage.labels("peers").observe(time.perf_counter() - t0)
+        delivered = [a for a in answers if a.status == "ok"]
+        absorbed = self.node.absorb([a.blob for a in delivered], frame,
+                                    [self.peers.expected_sender(a.peer) for a in delivered])
         reads = iter(absorbed.reports)  # one per delivered blob, in the same order
         report = []
         for a in answers:
@@ -136,20 +159,29 @@ class Daemon:
                     entry |= {"status": "error", "detail": r.error}
                 else:
                     entry |= {"cells": r.cells, "sender": r.sender}
-                    self.metrics.inc("mcop_blob_bytes_received_total", r.bytes)
+                    self.metrics.blob_bytes_received.inc(r.bytes)
             elif a.detail:
                 entry["detail"] = a.detail
-            self.metrics.inc("mcop_peer_answers_total", peer=a.peer, status=entry["status"])
+            self.metrics.peer_answers.labels(a.peer, entry["status"]).inc()
             report.append(entry)
         return absorbed, report
 
-    def answer(self, message: bytes) -> bytes | None:
-        """A peer's request message → the blob of this UAV's latest frame (None: nothing fresh)."""
+    def answer(self, message: bytes, nonce: str) -> bytes | None:
+        """A peer's request message → the blob of this UAV's latest frame (None: nothing fresh).
+        The request must be for a time within `clock_window_s` of this daemon's clock, and its nonce
+        new."""
+        request = self.node.read_request(message)
+        offset_s = request.time_us / 1e6 - time.time()
+        if abs(offset_s) > self.cfg.clock_window_s:
+            raise StaleRequest(f"the request is for a time {offset_s:+.1f} s from this daemon's clock (at most "
+                               f"{self.cfg.clock_window_s} s: replayed, or the UAVs' clocks disagree)")
+        if not self.replays.first_time(nonce):
+            raise ReplayedRequest("this request's nonce was already answered")
         with self.lock:
             frame = self.latest
-        blob = self.node.answer(frame, message)
+        blob = self.node.reply(frame, request)
         if blob is not None:
-            self.metrics.inc("mcop_blob_bytes_sent_total", len(blob))
+            self.metrics.blob_bytes_sent.inc(len(blob))
         return blob
 
     # ---- inputs -----------------------------------------------------------------------------------
@@ -159,9 +191,13 @@ class Daemon:
         if self.pose_source is None:
             raise NoPose("this daemon has no MAVLink source; send a `pose` field")
         try:
-            return self.pose_source.pose_at(time_us / 1e6)
+            pose = self.pose_source.pose_at(time_us / 1e6)
         except PoseUnavailable as e:
             raise NoPose(f"{e}; send a `pose` field to override") from None
+        out_of_range = position_out_of_range(pose.position)
+        if out_of_range:
+            raise NoPose(f"the MAVLink pose is unusable: {out_of_range}; send a `pose` field to override")
+        return pose
 
     def decode(self, uploads: list[bytes]) -> tuple[np.ndarray, list[np.ndarray]]:
         """The uploads as model-size RGB [N, H, W, 3] and each camera's intrinsics at that size."""
@@ -172,7 +208,7 @@ class Daemon:
         images, Ks = [], []
         for data, cc in zip(uploads, self.cfg.cameras):
             try:
-                img = decode_image(data, max_bytes=int(self.cfg.max_upload_mb * 1e6))
+                img = decode_image(data, max_bytes=int(self.cfg.max_upload_mb * 1e6), aspect=cc.width / cc.height)
             except ValueError as e:  # ImageError or ImageTooLarge: keep the type, name the camera
                 raise type(e)(f"{cc.name}: {e}") from None
             native = scale_intrinsics(cc.intrinsics(), (cc.width, cc.height), (img.shape[1], img.shape[0]))
@@ -216,19 +252,8 @@ class Daemon:
                 "latest_frame_us": latest.time_us if latest else None,
                 "swarm_key": bool(cfg.swarm_key), "uptime_s": round(time.time() - self.started, 1)}
 
-    def metrics_text(self) -> str:
+    def metrics_text(self) -> bytes:
         if self.pose_source is not None:
             age = self.pose_source.status()["pose_age_s"]
-            self.metrics.set("mcop_pose_age_seconds", float("nan") if age is None else age)
+            self.metrics.pose_age.set(float("nan") if age is None else age)
         return self.metrics.render()
-
-
-def _metrics() -> Metrics:
-    m = Metrics()
-    m.counter("mcop_requests_total", "HTTP requests by endpoint and status")
-    m.histogram("mcop_stage_seconds", "latency per stage (encode_and_mask, peers, fuse, total)")
-    m.counter("mcop_blob_bytes_sent_total", "bytes of MBEV blobs sent to peers")
-    m.counter("mcop_blob_bytes_received_total", "bytes of MBEV blobs received from peers")
-    m.counter("mcop_peer_answers_total", "peer answers by peer and status (ok, no_frame, timeout, error)")
-    m.gauge("mcop_pose_age_seconds", "age of the newest MAVLink pose sample")
-    return m

@@ -69,13 +69,16 @@ def uav_frame(bench: Path, scene: str, frame: int, k: int) -> UavFrame:
 
 
 def daemon_toml(uav_id: int, port: int, models: str, peers: list[str], mavlink: str | None,
-                cameras: list[dict], swarm_key: str | None = None, threads: int = 1) -> str:
+                cameras: list[dict], swarm_key: str | None = None, threads: int = 1, **settings) -> str:
+    """A daemon's TOML file; `settings` are any further ServeConfig fields."""
     lines = [f'models = "{models}"', f"uav_id = {uav_id}", f"port = {port}", f"threads = {threads}",
              f"peers = {json.dumps(peers)}", f"origin = {list(ORIGIN)}"]
     if mavlink:
         lines.append(f'mavlink = "{mavlink}"')
     if swarm_key:
         lines.append(f'swarm_key = "{swarm_key}"')
+    for name, value in settings.items():
+        lines.append(f"{name} = {str(value).lower() if isinstance(value, bool) else json.dumps(value)}")
     for c in cameras:
         lines += ["", "[[cameras]]", f'name = "{c["name"]}"', f"width = {c['width']}", f"height = {c['height']}",
                   f"K = {json.dumps(c['K'])}", f"yaw_deg = {c['yaw_deg']}", f"pitch_down_deg = {c['pitch_down_deg']}"]
@@ -97,9 +100,10 @@ def multipart(fields: dict[str, str], files: list[tuple[str, Path | bytes]]) -> 
     return b"".join(parts), f"multipart/form-data; boundary={boundary}"
 
 
-def post_form(url: str, fields: dict[str, str], files: list, timeout: float = 60.0) -> tuple[int, dict, bytes]:
+def post_form(url: str, fields: dict[str, str], files: list, timeout: float = 60.0,
+              headers: dict[str, str] | None = None) -> tuple[int, dict, bytes]:
     body, ctype = multipart(fields, files)
-    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": ctype})
+    req = urllib.request.Request(url, data=body, method="POST", headers={"Content-Type": ctype, **(headers or {})})
     try:
         with urllib.request.urlopen(req, timeout=timeout) as r:
             return r.status, dict(r.headers), r.read()

@@ -12,7 +12,8 @@ the text:
 | `tuple[float, float, float]` | three comma-separated numbers |
 | `X | None` | as X |
 
-A field with `text=False` (a list of tables, such as cameras) is read from the TOML file only.
+A field with `text=False` (a list of tables, such as cameras) is read from the TOML file only; one
+with `flag=False` (a secret) has no flag.
 """
 
 from __future__ import annotations
@@ -34,9 +35,10 @@ class SettingError(ValueError):
 
 def setting(default=dataclasses.MISSING, help: str = "", *, default_factory=dataclasses.MISSING,
             choices: tuple | None = None, aliases: tuple[str, ...] = (), metavar: str | None = None,
-            text: bool = True) -> dataclasses.Field:
-    """A dataclass field with what its flag and environment variable need."""
-    meta = {"help": help, "choices": choices, "aliases": aliases, "metavar": metavar, "text": text}
+            text: bool = True, flag: bool = True) -> dataclasses.Field:
+    """A dataclass field with what its flag and environment variable need. `flag=False`: no
+    command-line flag (a secret, which /proc/PID/cmdline would show); file and environment only."""
+    meta = {"help": help, "choices": choices, "aliases": aliases, "metavar": metavar, "text": text, "flag": flag}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -129,6 +131,8 @@ def add_flags(parser: argparse.ArgumentParser, cls) -> None:
     """One flag per text setting of `cls`; each defaults to None (not given)."""
     for f, hint in text_fields(cls):
         meta, flag = f.metadata, "--" + f.name.replace("_", "-")
+        if not meta.get("flag", True):
+            continue
         help_text = meta["help"] + _default_note(f)
         if _optional_of(hint) is bool:
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
@@ -145,7 +149,7 @@ def from_args(cls, args: argparse.Namespace) -> dict:
     """The settings given as flags (repeated list flags joined)."""
     values = {}
     for f, _ in text_fields(cls):
-        v = getattr(args, f.name, None)
+        v = getattr(args, f.name, None) if f.metadata.get("flag", True) else None
         if v is not None:
             values[f.name] = tuple(x for part in v for x in part) if isinstance(v, list) else v
     return values

@@ -22,7 +22,9 @@ def _add_serve(sub) -> None:
     p = sub.add_parser("serve", help="the UAV daemon: onnxruntime, MAVLink pose, peer exchange, HTTP API",
                        description="Serve /predict, /v1/frame and /v1/collab/request for one UAV. Every setting can "
                                    "also come from --config FILE.toml or an MCOP_EDGE_<SETTING> environment "
-                                   "variable (flags win, then the environment, then the file).")
+                                   "variable (flags win, then the environment, then the file). Secrets (swarm_key, "
+                                   "api_token) come from the file, the environment or a *_file setting, never a "
+                                   "flag.", allow_abbrev=False)
     p.add_argument("--config", help="TOML file with any of the settings (and [[cameras]])")
     add_flags(p, ServeConfig)
     p.set_defaults(func=cmd_serve)

@@ -71,8 +71,10 @@ def test_encoder_refuses_bad_arguments():
     feats, cells = features_and_cells(0.3)
     with pytest.raises(ValueError, match="disagree"):
         codec.encode_blob(feats[:, :16], cells, 1, 2, 0)
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(ValueError, match="finite"):
         codec.encode_blob(np.where(cells, np.nan, 0.0)[None].astype(np.float32), cells, 1, 2, 0)
+    with pytest.raises(ValueError, match="within ±65504"):
+        codec.encode_blob(np.where(cells, 7e4, 0.0)[None].astype(np.float32), cells, 1, 2, 0)
     with pytest.raises(ValueError, match="UAV ids"):
         codec.encode_blob(feats, cells, 70000, 2, 0)
     with pytest.raises(ValueError, match="dtype"):

@@ -39,7 +39,7 @@ def test_file_then_environment_then_flags(tmp_path):
 
 def test_every_setting_is_a_flag_and_a_variable_of_the_same_type(tmp_path):
     """One source: each text field of ServeConfig gives --flag and MCOP_EDGE_NAME, read the same way."""
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(allow_abbrev=False)  # as `serve`: --swarm-key is no --swarm-key-file
     settings.add_flags(parser, ServeConfig)
     samples = {int: "7", float: "2.5", str: "x", bool: "false"}
     for f, hint in settings.text_fields(ServeConfig):
@@ -48,10 +48,15 @@ def test_every_setting_is_a_flag_and_a_variable_of_the_same_type(tmp_path):
                 "value_dtype": "int8", "thread_pool": "per_session", "log_level": "info"}.get(f.name, samples.get(base))
         from_env = settings.from_env(ServeConfig, {f"MCOP_EDGE_{f.name.upper()}": text})[f.name]
         flag = "--" + f.name.replace("_", "-")
+        if not f.metadata["flag"]:  # a secret: environment and file only
+            with pytest.raises(SystemExit):
+                parser.parse_args([flag, text])
+            continue
         argv = ["--no-" + flag[2:]] if base is bool else [flag, text]
         from_flag = settings.from_args(ServeConfig, parser.parse_args(argv))[f.name]
         assert from_env == from_flag, f.name
     assert [f.name for f in dataclasses.fields(ServeConfig) if not f.metadata["text"]] == ["cameras"]
+    assert [f.name for f in dataclasses.fields(ServeConfig) if not f.metadata["flag"]] == ["swarm_key", "api_token"]
     both = settings.from_args(ServeConfig, parser.parse_args(["--peer", "http://a:1", "--peers", "http://b:2,http://c:3"]))
     assert both["peers"] == ("http://a:1", "http://b:2", "http://c:3")
 

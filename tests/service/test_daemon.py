@@ -25,7 +25,7 @@ from mcop_edge.runtime.node import Node, NodeConfig
 from mcop_edge.runtime.pose import Camera, rig_ego_to_pixel
 from mcop_edge.service.config import CameraConfig
 from mcop_edge.service.demo import ORIGIN, daemon_toml, get, post_form, uav_frame
-from mcop_edge.service.peers import HMAC_HEADER, REQUEST_TYPE, sign
+from mcop_edge.service.peers import HMAC_HEADER, NONCE_HEADER, REQUEST_TYPE, new_nonce, sign_request
 from mcop_edge.service.pose_field import parse_pose
 
 REPO = Path(__file__).resolve().parents[2]
@@ -39,9 +39,10 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
-def start_daemon(tmp: Path, uav_id: int, port: int, cameras, peers=(), mavlink=None, key=None) -> subprocess.Popen:
+def start_daemon(tmp: Path, uav_id: int, port: int, cameras, peers=(), mavlink=None, key=None,
+                 **settings) -> subprocess.Popen:
     cfg = tmp / f"uav{uav_id}-{port}.toml"
-    cfg.write_text(daemon_toml(uav_id, port, MODELS, list(peers), mavlink, cameras, swarm_key=key))
+    cfg.write_text(daemon_toml(uav_id, port, MODELS, list(peers), mavlink, cameras, swarm_key=key, **settings))
     log = (tmp / f"uav{uav_id}-{port}.log").open("w")
     p = subprocess.Popen(CLI + ["serve", "--config", str(cfg)], stdout=log, stderr=subprocess.STDOUT,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
@@ -139,7 +140,8 @@ def test_bad_inputs_get_4xx_json_and_the_daemon_keeps_serving(swarm, tmp_path):
               (codec.encode_request(9, t, (0.0, 0.0, 50.0), 0.0, "00" * 32, np.ones((32, 32), bool)), 409,
                "wrong fingerprint")]
     for body, code, error in collab:
-        req = urllib.request.Request(url + "/v1/collab/request", data=body, headers={"Content-Type": REQUEST_TYPE})
+        req = urllib.request.Request(url + "/v1/collab/request", data=body,
+                                     headers={"Content-Type": REQUEST_TYPE, NONCE_HEADER: new_nonce()})
         try:
             urllib.request.urlopen(req, timeout=10)
             raise AssertionError("accepted")
@@ -215,15 +217,21 @@ def test_swarm_key_is_required_for_collaboration(val_bench, tmp_path):
     url = f"http://127.0.0.1:{port}"
     try:
         fingerprint = json.loads(get(url + "/v1/info")[1])["model"]["fingerprint"]
-        body = codec.encode_request(2, 0, (0.0, 0.0, 50.0), 0.0, fingerprint, np.ones((32, 32), bool))
-        for headers, code in (({}, 401), (sign("wrong", body), 401), (sign("s3cret", body), 204)):
+        body = codec.encode_request(2, int(time.time() * 1e6), (0.0, 0.0, 50.0), 0.0, fingerprint,
+                                    np.ones((32, 32), bool))
+        n1, n2 = new_nonce(), new_nonce()
+        for nonce, headers, code, error in ((n1, {}, 401, "bad swarm key"),
+                                            (n1, sign_request("wrong", n1, body), 401, "bad swarm key"),
+                                            (n1, sign_request("s3cret", n2, body), 401, "bad swarm key"),  # other nonce
+                                            (n1, sign_request("s3cret", n1, body), 204, ""),
+                                            (n1, sign_request("s3cret", n1, body), 409, "replayed request")):
             req = urllib.request.Request(url + "/v1/collab/request", data=body,
-                                         headers={"Content-Type": REQUEST_TYPE, **headers})
+                                         headers={"Content-Type": REQUEST_TYPE, NONCE_HEADER: nonce, **headers})
             try:
                 with urllib.request.urlopen(req, timeout=10) as r:
                     assert r.status == code
             except urllib.error.HTTPError as e:
-                assert e.code == code and json.loads(e.read())["error"] == "bad swarm key"
+                assert e.code == code and json.loads(e.read())["error"] == error
         assert HMAC_HEADER == "X-MCOP-HMAC"
     finally:
         stop(p)
