@@ -125,7 +125,7 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
     body, ctype = predict_form(uav, cfg.response_format, cfg.collaborate)
     client = _Client(cfg)
     lock = threading.Lock()
-    latencies, statuses, details, peers = [], Counter(), {}, Counter()
+    latencies, answered, statuses, details, peers = [], [], Counter(), {}, Counter()
     server: dict[str, list[float]] = {}
     bar = tqdm(total=cfg.requests, desc="load", unit="req", disable=not progress, leave=False)
     start = time.perf_counter()
@@ -136,6 +136,8 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
         done = time.perf_counter()
         with lock:
             statuses[status] += 1
+            if status.isdigit():  # any HTTP answer, a 503 included
+                answered.append((done - scheduled) * 1e3)
             if detail:
                 details.setdefault(status, detail)
             if status == "200":
@@ -158,7 +160,8 @@ def run_load(cfg: LoadConfig, uav: UavInput, progress: bool = True) -> dict:
             "issued": issued, "not_sent": not_sent, "seconds": elapsed, "throughput_per_s": ok / elapsed,
             "statuses": dict(sorted(statuses.items())), "first_error_detail": details,
             "errors": sum(v for k, v in statuses.items() if k != "200"),
-            "latency_ms": summary(latencies), "server_total_ms": summary(server.get("total", [])),
+            "latency_ms": summary(latencies), "answered_latency_ms": summary(answered),
+            "server_total_ms": summary(server.get("total", [])),
             "server_stages_ms": {k: summary(v) for k, v in server.items()}, "peer_answers": dict(peers),
             "collaborate": cfg.collaborate}
 
@@ -226,7 +229,8 @@ def render_load(r: dict) -> str:
     stages = r.get("server_stages_ms", {})
     if stages:
         lines.append("daemon p50 per stage: " + ", ".join(f"{k} {v['p50']:.1f} ms" for k, v in stages.items()))
-    for name, key in (("client latency", "latency_ms"), ("daemon total", "server_total_ms")):
+    for name, key in (("client latency", "latency_ms"), ("any answer", "answered_latency_ms"),
+                      ("daemon total", "server_total_ms")):
         s = r[key]
         if s.get("n"):
             lines.append(f"{name + ' (ms)':<22}" + "  ".join(f"{c} {s[c]:.1f}" for c in

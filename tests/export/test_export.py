@@ -17,7 +17,7 @@ from onnx import TensorProto, helper
 
 from mcop_edge.export import verify
 from mcop_edge.export.to_onnx import ExportConfig, export, model_fingerprint
-from mcop_edge.models.checkpoint import load_model, save_checkpoint
+from mcop_edge.models.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_model, read_checkpoint, save_checkpoint
 from mcop_edge.models.data.reader import SynthDataset
 from mcop_edge.models.network.config import network_config
 from mcop_edge.models.network.mcop import MCOP
@@ -207,6 +207,27 @@ def _cli(*args, script=False):
     cmd = [sys.executable, str(REPO / "export" / "to_onnx.py")] if script else [sys.executable, "-m",
                                                                                 "mcop_edge.service.cli", "export"]
     return subprocess.run(cmd + list(args), capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+class _Payload:
+    """What a hostile checkpoint could carry: unpickling it calls a function of the attacker's choice."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+def test_a_checkpoint_cannot_run_code(tmp_path):
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "config": {}, "model": {}, "payload": _Payload(marker)}, evil)
+    with pytest.raises(CheckpointError, match="cannot be read safely"):
+        read_checkpoint(evil)
+    assert not marker.exists()
+    torch.load(evil, weights_only=False)  # what loading it the old way did
+    assert marker.exists()
 
 
 def test_cli_errors(checkpoint, tmp_path):
