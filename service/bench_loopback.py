@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-from .demo import daemon_toml, post_form, stop_processes, uav_frame, wait_ready
+from .demo import daemon_toml, post_frames, start_serve, stop_processes, uav_frame, wait_ready
 from .load import LoadConfig, render_load, run_load
 from .profile_input import benchmark_input, first_val_scene, read_index
 
@@ -46,17 +44,11 @@ def run(a: argparse.Namespace) -> dict:
             peers = [x for j, x in enumerate(urls) if j != k] if k == 0 else []
             cfg = out / f"uav{k + 1}.toml"
             cfg.write_text(daemon_toml(k + 1, ports[k], a.models, peers, None, u.cameras, threads=a.threads, **extra))
-            logs.append((out / f"uav{k + 1}.log").open("w"))
-            procs.append(subprocess.Popen([sys.executable, "-m", "mcop_edge.service.cli", "serve", "--config",
-                                           str(cfg)], stdout=logs[-1], stderr=subprocess.STDOUT,
-                                          env={**os.environ, "OMP_NUM_THREADS": "1"}))
+            proc, log_file = start_serve(cfg, out / f"uav{k + 1}.log")
+            procs.append(proc)
+            logs.append(log_file)
         wait_ready(urls, 120, procs)
-        t_us = int(time.time() * 1e6)
-        for url, u in zip(urls[1:], frames[1:]):  # the peers' frames, which they answer from
-            status, _, body = post_form(url + "/v1/frame", {"timestamp_us": str(t_us), "pose": u.pose_json},
-                                        [("images", p) for p in u.images])
-            if status != 200:
-                raise RuntimeError(f"{url}/v1/frame answered {status}: {body[:200]!r}")
+        post_frames(urls[1:], frames[1:], int(time.time() * 1e6))  # the peers' frames, which they answer from
         ego = benchmark_input(bench, 1, scene, 0).uavs[0]
         cfg = LoadConfig(url=urls[0], requests=a.requests, concurrency=a.concurrency, rate=a.rate,
                          duration_s=a.duration, timeout_s=30.0)

@@ -13,14 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
 from .bench_loopback import _free_port
-from .demo import daemon_toml, post_form, stop_processes, uav_frame, wait_ready
+from .demo import daemon_toml, post_form, post_frames, start_serve, stop_processes, uav_frame, wait_ready
 from .load import LoadConfig, run_load
 from .profile_input import benchmark_input, first_val_scene, read_index
 
@@ -63,17 +62,11 @@ def run(a: argparse.Namespace) -> dict:
             admission = {k: v for k, v in (("slots", a.slots), ("queue", a.queue)) if v is not None}
             cfg.write_text(daemon_toml(k + 1, port, a.models, peers, None, u.cameras, threads=a.threads,
                                        frame_tolerance_ms=1e9, **admission))
-            logs.append((out / f"uav{k + 1}.log").open("w"))
-            procs.append(subprocess.Popen([a.serve_python, "-m", "mcop_edge.service.cli", "serve", "--config",
-                                           str(cfg)], stdout=logs[-1], stderr=subprocess.STDOUT,
-                                          env={**os.environ, "OMP_NUM_THREADS": "1"}))
+            proc, log_file = start_serve(cfg, out / f"uav{k + 1}.log", a.serve_python)
+            procs.append(proc)
+            logs.append(log_file)
         wait_ready(urls, 120, procs)
-        t_us = int(time.time() * 1e6)
-        for url, u in zip(urls, frames):  # each UAV's frame, which its peers are answered from
-            status, _, body = post_form(url + "/v1/frame", {"timestamp_us": str(t_us), "pose": u.pose_json},
-                                        [("images", p) for p in u.images])
-            if status != 200:
-                raise RuntimeError(f"{url}/v1/frame answered {status}: {body[:200]!r}")
+        post_frames(urls, frames, int(time.time() * 1e6))  # each UAV's frame, which its peers are answered from
         for _ in range(3):  # warm up: every graph, arena and decoder once more
             for url, u in zip(urls, frames):
                 post_form(url + "/predict", {"pose": u.pose_json}, [("images", p) for p in u.images])

@@ -121,6 +121,24 @@ def get(url: str, timeout: float = 5.0) -> tuple[int, bytes]:
         return 0, b""
 
 
+def start_serve(config: Path, log_path: Path, python: str = sys.executable) -> tuple[subprocess.Popen, object]:
+    """`mcop-edge serve --config CONFIG` as a process (one onnxruntime thread pool per process, so
+    several share the cores), its output in `log_path`; (process, open log file)."""
+    log = log_path.open("w")
+    proc = subprocess.Popen([python, "-m", "mcop_edge.service.cli", "serve", "--config", str(config)], stdout=log,
+                            stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    return proc, log
+
+
+def post_frames(urls: list[str], frames: list[UavFrame], t_us: int) -> None:
+    """Each UAV's frame to its daemon's /v1/frame (what its peers are answered from)."""
+    for url, u in zip(urls, frames):
+        status, _, body = post_form(url + "/v1/frame", {"timestamp_us": str(t_us), "pose": u.pose_json},
+                                    [("images", p) for p in u.images])
+        if status != 200:
+            raise RuntimeError(f"{url}/v1/frame answered {status}: {body[:200]!r}")
+
+
 def wait_ready(urls: list[str], timeout: float, procs: list[subprocess.Popen]) -> None:
     deadline = time.time() + timeout
     pending = list(urls)
@@ -180,9 +198,9 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
             cfg = outdir / f"uav{k + 1}.toml"
             cfg.write_text(daemon_toml(k + 1, base_port + k, models, [x for j, x in enumerate(urls) if j != k],
                                        f"udpin:127.0.0.1:{mavlink_port + k}", u.cameras))
-            logs.append((outdir / f"uav{k + 1}.log").open("w"))
-            procs.append(subprocess.Popen(cli + ["serve", "--config", str(cfg)], stdout=logs[-1],
-                                          stderr=subprocess.STDOUT, env=env))
+            proc, log_file = start_serve(cfg, outdir / f"uav{k + 1}.log")
+            procs.append(proc)
+            logs.append(log_file)
         for k, u in enumerate(first):  # after the daemons: their udpin sockets must exist first
             x, y, z = u.position
             procs.append(subprocess.Popen(cli + ["sim-autopilot", "--connect", f"udpout:127.0.0.1:{mavlink_port + k}",
