@@ -2,8 +2,10 @@
 `Node`, the pose source, the latest frame (what peers are answered from), the peer client and the
 Prometheus metrics. service/app.py parses requests, calls these methods and renders their results.
 
-Errors are typed (`NoPose`, `NoGimbal`, `WrongCameraCount`, and `BadPose`, `ImageError` and the
-node's from below); the app maps each type to an HTTP status.
+The graphs run in its inference slots (service/admission.py); a peer request is answered once per
+nonce and only for a time near this daemon's clock. Errors are typed (`NoPose`, `NoGimbal`,
+`WrongCameraCount`, `StaleRequest`, `ReplayedRequest`, `Overloaded`, and `BadPose`, `ImageError`
+and the node's from below); the app maps each type to an HTTP status.
 """
 
 from __future__ import annotations
