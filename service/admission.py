@@ -96,8 +96,3 @@ class Slots:
 
     def _first(self) -> _Ticket | None:
         return next((t for t in self._waiting if not t.superseded), None)
-
-    @property
-    def waiting(self) -> int:
-        with self._cond:
-            return len(self._waiting)

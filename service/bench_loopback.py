@@ -16,7 +16,9 @@ import sys
 import time
 from pathlib import Path
 
-from .demo import daemon_toml, post_frames, start_serve, stop_processes, uav_frame, wait_ready
+from mcop_edge.runtime.providers import THREAD_POOLS
+
+from .demo import daemon_toml, post_frames, start_daemons, stop_processes, uav_frame, wait_ready
 from .load import LoadConfig, render_load, run_load
 from .profile_input import benchmark_input, first_val_scene, read_index
 
@@ -25,6 +27,22 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def add_common_arguments(p: argparse.ArgumentParser, out: str) -> None:
+    """The flags both loopback benchmarks take: what to play, where, and where the report goes."""
+    p.add_argument("--data", required=True)
+    p.add_argument("--models", default="models/zoo/tiny")
+    p.add_argument("--scene")
+    p.add_argument("--out", default=out, help="daemon configs and logs")
+    p.add_argument("--json")
+
+
+def finish(report: dict, text: str, json_path: str | None) -> int:
+    print(text)
+    if json_path:
+        Path(json_path).write_text(json.dumps(report, indent=1) + "\n")
+    return 0
 
 
 def run(a: argparse.Namespace) -> dict:
@@ -40,13 +58,8 @@ def run(a: argparse.Namespace) -> dict:
     extra = {"thread_pool": a.thread_pool, "spinning": not a.no_spinning, "providers": a.providers,
              "frame_tolerance_ms": 1e9}
     try:
-        for k, u in enumerate(frames):
-            peers = [x for j, x in enumerate(urls) if j != k] if k == 0 else []
-            cfg = out / f"uav{k + 1}.toml"
-            cfg.write_text(daemon_toml(k + 1, ports[k], a.models, peers, None, u.cameras, threads=a.threads, **extra))
-            proc, log_file = start_serve(cfg, out / f"uav{k + 1}.log")
-            procs.append(proc)
-            logs.append(log_file)
+        start_daemons(out, [daemon_toml(k + 1, ports[k], a.models, urls[1:] if k == 0 else [], None, u.cameras,
+                                        threads=a.threads, **extra) for k, u in enumerate(frames)], procs, logs)
         wait_ready(urls, 120, procs)
         post_frames(urls[1:], frames[1:], int(time.time() * 1e6))  # the peers' frames, which they answer from
         ego = benchmark_input(bench, 1, scene, 0).uavs[0]
@@ -63,9 +76,7 @@ def run(a: argparse.Namespace) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mcop_edge.service.bench_loopback", description=__doc__.split("\n")[0])
-    p.add_argument("--data", required=True)
-    p.add_argument("--models", default="models/zoo/tiny")
-    p.add_argument("--scene")
+    add_common_arguments(p, "/tmp/mcop-bench-loopback")
     p.add_argument("--peers", type=int, default=3)
     p.add_argument("--requests", type=int, default=50)
     p.add_argument("--concurrency", type=int)
@@ -73,20 +84,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=120.0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--providers", nargs="+", default=["cpu"])
-    p.add_argument("--thread-pool", default="shared", choices=["shared", "per_session"])
+    p.add_argument("--thread-pool", default="shared", choices=THREAD_POOLS)
     p.add_argument("--no-spinning", action="store_true")
     p.add_argument("--warmup", type=int, default=1, help="a discarded round of the same load first (default 1)")
-    p.add_argument("--out", default="/tmp/mcop-bench-loopback", help="daemon configs and logs")
-    p.add_argument("--json")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     if a.concurrency is None and a.rate is None:
         a.concurrency = 1
     report = run(a)
-    print(render_load(report))
-    if a.json:
-        Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
-    return 0
+    return finish(report, render_load(report), a.json)
 
 
 if __name__ == "__main__":

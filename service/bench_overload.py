@@ -11,15 +11,14 @@ process_resident_memory_bytes); then how long until each serves a `/predict` aga
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import threading
 import time
 from pathlib import Path
 
-from .bench_loopback import _free_port
-from .demo import daemon_toml, post_form, post_frames, start_serve, stop_processes, uav_frame, wait_ready
+from .bench_loopback import _free_port, add_common_arguments, finish
+from .demo import daemon_toml, post_form, post_frames, start_daemons, stop_processes, uav_frame, wait_ready
 from .load import LoadConfig, run_load
 from .profile_input import benchmark_input, first_val_scene, read_index
 
@@ -50,82 +49,96 @@ def run(a: argparse.Namespace) -> dict:
     K = a.uavs
     frames = [uav_frame(bench, scene, 0, k) for k in range(K)]
     inputs = benchmark_input(bench, K, scene, 0).uavs
-    urls = [f"http://127.0.0.1:{_free_port()}" for _ in range(K)]
+    ports = [_free_port() for _ in range(K)]
+    urls = [f"http://127.0.0.1:{p}" for p in ports]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    admission = {k: v for k, v in (("slots", a.slots), ("queue", a.queue)) if v is not None}
     procs, logs = [], []
     try:
-        for k, u in enumerate(frames):
-            cfg = out / f"uav{k + 1}.toml"
-            port = int(urls[k].rsplit(":", 1)[1])
-            peers = [x for j, x in enumerate(urls) if j != k]
-            admission = {k: v for k, v in (("slots", a.slots), ("queue", a.queue)) if v is not None}
-            cfg.write_text(daemon_toml(k + 1, port, a.models, peers, None, u.cameras, threads=a.threads,
-                                       frame_tolerance_ms=1e9, **admission))
-            proc, log_file = start_serve(cfg, out / f"uav{k + 1}.log", a.serve_python)
-            procs.append(proc)
-            logs.append(log_file)
+        start_daemons(out, [daemon_toml(k + 1, ports[k], a.models, urls[:k] + urls[k + 1:], None, u.cameras,
+                                        threads=a.threads, frame_tolerance_ms=1e9, **admission)
+                            for k, u in enumerate(frames)], procs, logs, a.serve_python)
         wait_ready(urls, 120, procs)
         post_frames(urls, frames, int(time.time() * 1e6))  # each UAV's frame, which its peers are answered from
         for _ in range(3):  # warm up: every graph, arena and decoder once more
             for url, u in zip(urls, frames):
                 post_form(url + "/predict", {"pose": u.pose_json}, [("images", p) for p in u.images])
-        idle = [rss_mib(p.pid) for p in procs]
-        peaks = list(idle)
-        stop = threading.Event()
-
-        def sample() -> None:
-            while not stop.is_set():
-                for k, proc in enumerate(procs):
-                    v = rss_mib(proc.pid)
-                    if v is not None:
-                        peaks[k] = max(peaks[k], v)
-                time.sleep(0.25)
-
-        sampler = threading.Thread(target=sample, daemon=True)
-        sampler.start()
-        reports: list[dict | None] = [None] * K
-
-        def load(k: int) -> None:
-            cfg = LoadConfig(url=urls[k], requests=int(a.rate * a.duration), rate=a.rate, duration_s=a.duration,
-                             timeout_s=10.0)
-            reports[k] = run_load(cfg, inputs[k], progress=False)
-
-        threads = [threading.Thread(target=load, args=(k,)) for k in range(K)]
-        load_end = time.perf_counter() + a.duration  # when the last request is offered
-        for t in threads:
-            t.start()
-        time.sleep(max(0.0, load_end - time.perf_counter()))
-        recovery = [0.0] * K
-
-        def recover(k: int) -> None:  # how long until this daemon serves a /predict again (at most 60 s)
-            u = frames[k]
-            while _status(urls[k] + "/predict", u) != 200:
-                if time.perf_counter() - load_end > RECOVERY_LIMIT_S:
-                    recovery[k] = float("inf")
-                    return
-                time.sleep(0.05)
-            recovery[k] = time.perf_counter() - load_end
-
-        probes = [threading.Thread(target=recover, args=(k,)) for k in range(K)]  # while the load drains
-        for t in probes:
-            t.start()
-        for t in probes + threads:
-            t.join()
-        time.sleep(1.0)
-        stop.set()
-        sampler.join()
+        with RssPeaks([p.pid for p in procs]) as rss:
+            reports, recovery = _offer_load(a, urls, frames, inputs)
+            time.sleep(1.0)
         after = [rss_mib(p.pid) for p in procs]
     finally:
         stop_processes(procs, logs)
-    daemons = [{"url": urls[k], "idle_rss_mib": idle[k], "peak_rss_mib": peaks[k], "after_rss_mib": after[k],
-                "peak_over_idle": peaks[k] / idle[k], "recovery_s": recovery[k], "statuses": reports[k]["statuses"],
-                "issued": reports[k]["issued"], "not_sent": reports[k]["not_sent"],
-                "answered_latency_ms": reports[k]["answered_latency_ms"], "latency_ms": reports[k]["latency_ms"]}
+    daemons = [{"url": urls[k], "idle_rss_mib": rss.idle[k], "peak_rss_mib": rss.peaks[k], "after_rss_mib": after[k],
+                "peak_over_idle": rss.peaks[k] / rss.idle[k], "recovery_s": recovery[k],
+                **{key: reports[k][key] for key in ("statuses", "issued", "not_sent", "answered_latency_ms",
+                                                    "latency_ms")}}
                for k in range(K)]
     return {"scene": scene, "uavs": K, "rate_per_daemon": a.rate, "duration_s": a.duration, "threads": a.threads,
             "slots": a.slots, "queue": a.queue, "cores": os.cpu_count(), "serve_python": a.serve_python,
             "daemons": daemons}
+
+
+class RssPeaks:
+    """The resident memory of some processes when entered (`idle`) and its peak while inside,
+    sampled every 0.25 s by a thread."""
+
+    def __init__(self, pids: list[int]) -> None:
+        self.pids = pids
+        self.idle = [rss_mib(p) for p in pids]
+        self.peaks = list(self.idle)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def _sample(self) -> None:
+        while not self._stop.is_set():
+            for k, pid in enumerate(self.pids):
+                v = rss_mib(pid)
+                if v is not None:
+                    self.peaks[k] = max(self.peaks[k], v)
+            time.sleep(0.25)
+
+    def __enter__(self) -> RssPeaks:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def _offer_load(a: argparse.Namespace, urls: list[str], frames: list, inputs: list) -> tuple[list[dict], list[float]]:
+    """Every daemon offered `a.rate` /predict per second for `a.duration` s at once (open loop);
+    the load reports, and per daemon how long after the last request was offered it served a
+    /predict again (probing while the load drains; inf after RECOVERY_LIMIT_S)."""
+    K = len(urls)
+    reports: list[dict] = [{}] * K
+    recovery = [float("inf")] * K
+
+    def load(k: int) -> None:
+        cfg = LoadConfig(url=urls[k], requests=int(a.rate * a.duration), rate=a.rate, duration_s=a.duration,
+                         timeout_s=10.0)
+        reports[k] = run_load(cfg, inputs[k], progress=False)
+
+    def recover(k: int) -> None:
+        while time.perf_counter() - load_end <= RECOVERY_LIMIT_S:
+            if _status(urls[k] + "/predict", frames[k]) == 200:
+                recovery[k] = time.perf_counter() - load_end
+                return
+            time.sleep(0.05)
+
+    loads = [threading.Thread(target=load, args=(k,)) for k in range(K)]
+    load_end = time.perf_counter() + a.duration  # when the last request is offered
+    for t in loads:
+        t.start()
+    time.sleep(max(0.0, load_end - time.perf_counter()))
+    probes = [threading.Thread(target=recover, args=(k,)) for k in range(K)]
+    for t in probes:
+        t.start()
+    for t in probes + loads:
+        t.join()
+    return reports, recovery
 
 
 def render(r: dict) -> str:
@@ -147,9 +160,7 @@ def render(r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mcop_edge.service.bench_overload", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True)
-    p.add_argument("--models", default="models/zoo/tiny")
-    p.add_argument("--scene")
+    add_common_arguments(p, "/tmp/mcop-bench-overload")
     p.add_argument("--uavs", type=int, default=4)
     p.add_argument("--rate", type=float, default=10.0, help="/predict per second offered to each daemon")
     p.add_argument("--duration", type=float, default=10.0)
@@ -158,14 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--queue", type=int, help="the daemons' setting (default: theirs)")
     p.add_argument("--serve-python", default=sys.executable,
                    help="the Python whose mcop-edge serves (another install: an earlier version, side by side)")
-    p.add_argument("--out", default="/tmp/mcop-bench-overload", help="daemon configs and logs")
-    p.add_argument("--json")
     a = p.parse_args(argv)
     report = run(a)
-    print(render(report))
-    if a.json:
-        Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
-    return 0
+    return finish(report, render(report), a.json)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from mcop_edge.runtime.pose_buffer import PoseUnavailable
 from .admission import Slots
 from .config import CameraConfig, ServeConfig
 from .peers import PeerClient
-from .pose_field import BadPose, parse_pose, position_out_of_range
+from .pose_field import parse_pose, position_out_of_range
 from .prometheus import DaemonMetrics
 from .replay import ReplayGuard
 
@@ -111,8 +111,6 @@ class Daemon:
         images, Ks = self.decode(uploads)
         pose = self.pose_for(pose_json, time_us)
         e2p = rig_ego_to_pixel(pose, [Camera(K, self.mount(cc, pose)) for K, cc in zip(Ks, self.cfg.cameras)])
-        if not np.all(np.isfinite(e2p)):
-            raise BadPose("the pose and the camera mounts give a projection with NaN or infinity")
         t0 = time.perf_counter()
         frame = self.node.encode(images, e2p, pose.world_from_ego(), pose.altitude, time_us)
         ms = {"encode_and_mask": (time.perf_counter() - t0) * 1e3}

@@ -121,13 +121,18 @@ def get(url: str, timeout: float = 5.0) -> tuple[int, bytes]:
         return 0, b""
 
 
-def start_serve(config: Path, log_path: Path, python: str = sys.executable) -> tuple[subprocess.Popen, object]:
-    """`mcop-edge serve --config CONFIG` as a process (one onnxruntime thread pool per process, so
-    several share the cores), its output in `log_path`; (process, open log file)."""
-    log = log_path.open("w")
-    proc = subprocess.Popen([python, "-m", "mcop_edge.service.cli", "serve", "--config", str(config)], stdout=log,
-                            stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    return proc, log
+def start_daemons(out: Path, tomls: list[str], procs: list[subprocess.Popen], logs: list,
+                  python: str = sys.executable) -> None:
+    """One `mcop-edge serve` process per TOML text (OUT/uavK.toml, its output in OUT/uavK.log),
+    appended to `procs` and `logs` as it starts, so that the caller's `stop_processes` stops every
+    one that did."""
+    for k, text in enumerate(tomls):
+        config = out / f"uav{k + 1}.toml"
+        config.write_text(text)
+        logs.append((out / f"uav{k + 1}.log").open("w"))
+        procs.append(subprocess.Popen([python, "-m", "mcop_edge.service.cli", "serve", "--config", str(config)],
+                                      stdout=logs[-1], stderr=subprocess.STDOUT,
+                                      env={**os.environ, "OMP_NUM_THREADS": "1"}))
 
 
 def post_frames(urls: list[str], frames: list[UavFrame], t_us: int) -> None:
@@ -194,13 +199,9 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
     cli = [sys.executable, "-m", "mcop_edge.service.cli"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     try:
-        for k, u in enumerate(first):
-            cfg = outdir / f"uav{k + 1}.toml"
-            cfg.write_text(daemon_toml(k + 1, base_port + k, models, [x for j, x in enumerate(urls) if j != k],
-                                       f"udpin:127.0.0.1:{mavlink_port + k}", u.cameras))
-            proc, log_file = start_serve(cfg, outdir / f"uav{k + 1}.log")
-            procs.append(proc)
-            logs.append(log_file)
+        start_daemons(outdir, [daemon_toml(k + 1, base_port + k, models, [x for j, x in enumerate(urls) if j != k],
+                                           f"udpin:127.0.0.1:{mavlink_port + k}", u.cameras)
+                               for k, u in enumerate(first)], procs, logs)
         for k, u in enumerate(first):  # after the daemons: their udpin sockets must exist first
             x, y, z = u.position
             procs.append(subprocess.Popen(cli + ["sim-autopilot", "--connect", f"udpout:127.0.0.1:{mavlink_port + k}",

@@ -71,13 +71,16 @@ def sign_answer(key: str | None, nonce: str, request: bytes, blob: bytes) -> dic
 
 
 def verify_request(key: str | None, nonce: str, body: bytes, signature: str | None) -> bool:
-    return not key or (signature is not None and hmac.compare_digest(sign_request(key, nonce, body)[HMAC_HEADER],
-                                                                     signature))
+    return _matches(sign_request(key, nonce, body), signature)
 
 
 def verify_answer(key: str | None, nonce: str, request: bytes, blob: bytes, signature: str | None) -> bool:
-    return not key or (signature is not None and
-                       hmac.compare_digest(sign_answer(key, nonce, request, blob)[HMAC_HEADER], signature))
+    return _matches(sign_answer(key, nonce, request, blob), signature)
+
+
+def _matches(expected: dict[str, str], signature: str | None) -> bool:
+    """True without a key (nothing expected), else when `signature` is the expected HMAC."""
+    return not expected or (signature is not None and hmac.compare_digest(expected[HMAC_HEADER], signature))
 
 
 def new_nonce() -> str:

@@ -17,6 +17,7 @@ import resource
 import tempfile
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +98,11 @@ class ModelRun:
     torch_samples: dict[str, list[float]] = field(default_factory=lambda: {s: [] for s in GRAPH_STAGES})
     last: dict = field(default_factory=dict)  # the arrays of the latest chain
 
+    @cached_property
+    def asker(self) -> node.Node:
+        """The ego's node (UAV 0), which asks the peers with the configured byte budget."""
+        return node.Node(self.engine, node.NodeConfig(uav_id=0, byte_budget=self.cfg.budget))
+
     def decode(self, uav: UavInput) -> tuple[np.ndarray, np.ndarray]:
         """The daemon's decode stage: images at the model size [N, H, W, 3] and ego_to_pixel [N, 4, 4]."""
         size = self.engine.manifest.image_size
@@ -128,8 +134,7 @@ class ModelRun:
         with clock("request"):
             state = node.UavState(enc["occ_feat"], enc["bev_feat"], m["quality"], m["support"], m["request"],
                                   ego.world_from_ego)
-            asker = node.Node(self.engine, node.NodeConfig(uav_id=0, byte_budget=self.cfg.budget))
-            message = asker.ask(node.Frame(ts, state, ego.altitude))
+            message = self.asker.ask(node.Frame(ts, state, ego.altitude))
         blobs, peer_ms = [], []
         for j, (peer, frame) in enumerate(self.peers, start=1):
             p: dict[str, float] = {}

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from mcop_edge.runtime.blob_size import VALUE_DTYPES
+from mcop_edge.runtime.providers import OPENVINO_PRECISIONS, THREAD_POOLS
 
 from .cli_util import non_negative_int
 
@@ -50,9 +51,9 @@ def add_parsers(sub) -> None:
                    help="onnxruntime intra-op threads (default 0: one per physical core)")
     p.add_argument("--providers", nargs="+", default=["cpu"], metavar="EP",
                    help="cpu or openvino (the openvino extra), or onnxruntime's provider names (default cpu)")
-    p.add_argument("--openvino-precision", default="f32", choices=["f32", "bf16", "f16"],
+    p.add_argument("--openvino-precision", default="f32", choices=OPENVINO_PRECISIONS,
                    help="OpenVINO inference precision (default f32; OpenVINO's own default is bf16 on AMX CPUs)")
-    p.add_argument("--thread-pool", default="shared", choices=["shared", "per_session"],
+    p.add_argument("--thread-pool", default="shared", choices=THREAD_POOLS,
                    help="one onnxruntime pool for all graphs (default, as the daemon) or one per graph")
     p.add_argument("--no-spinning", action="store_true", help="per-session pools: threads sleep after each run")
     p.add_argument("--peers", type=non_negative_int, default=3, help="peers answering the ego (default 3)")
