@@ -26,7 +26,7 @@ from torch import nn
 
 from mcop_edge.models.network.cafi import OccupancyHead
 from mcop_edge.models.network.mcop import MCOP
-from mcop_edge.models.network.safe import CrossVoxelAttention, VoxelImageAttention
+from mcop_edge.models.network.safe import CrossVoxelAttention, VoxelImageAttention, level_scale
 
 OUTSIDE = 10.0  # a normalised image position far outside every level: GridSample reads zeros there
 HEAD_CHUNKS = 4  # z-chunks of the occupancy head (each chunk's 128-channel activations ≈ 8 MB)
@@ -35,7 +35,8 @@ HEAD_CHUNKS = 4  # z-chunks of the occupancy head (each chunk's 128-channel acti
 class FastVoxelImageAttention(nn.Module):
     """`VoxelImageAttention` for one swarm member (B = 1) with N cameras and L levels."""
 
-    def __init__(self, ref: VoxelImageAttention, level_shapes: list[tuple[int, int]]) -> None:
+    def __init__(self, ref: VoxelImageAttention, level_shapes: list[tuple[int, int]],
+                 image_size: tuple[int, int]) -> None:
         super().__init__()
         cfg = ref.cfg
         C, H, L, A, P = cfg.embed_dims, cfg.num_heads, cfg.num_levels, cfg.anchors, cfg.image_points
@@ -46,10 +47,12 @@ class FastVoxelImageAttention(nn.Module):
         h0, w0 = self.level_shapes[0]
         if any(h > h0 or w > w0 for h, w in self.level_shapes):
             raise ValueError(f"the first level must be the largest, got {level_shapes}")
-        # grid columns (head, level, anchor, point, xy) in GridSample's [-1, 1] of the padded map:
-        # g = 2·(uv + offset / size_l)·(size_l / size_0) − 1 = 2·uv·(size_l / size_0) + 2·offset / size_0 − 1
+        # grid columns (head, level, anchor, point, xy) in GridSample's [-1, 1] of the padded map, with
+        # k_l = level_scale (the image's share of what level l covers):
+        # g = 2·(k_l·uv + offset / size_l)·(size_l / size_0) − 1 = 2·k_l·uv·(size_l / size_0) + 2·offset / size_0 − 1
         size = torch.tensor([[w, h] for h, w in self.level_shapes], dtype=torch.float64)  # [L, 2]
-        ratio = (size / size[0]).view(1, L, 1, 1, 2).expand(H, L, A, P, 2)
+        k = level_scale(image_size, self.level_shapes).double()  # [L, 2]
+        ratio = (k * size / size[0]).view(1, L, 1, 1, 2).expand(H, L, A, P, 2)
         inv0 = (2.0 / size[0]).view(1, 1, 1, 1, 2).expand(H, L, A, P, 2)
         w_off = ref.sampling_offsets.weight.detach().double().view(H, L, A, P, 2, C) * inv0[..., None]
         b_off = ref.sampling_offsets.bias.detach().double().view(H, L, A, P, 2) * inv0 - 1.0
@@ -65,9 +68,9 @@ class FastVoxelImageAttention(nn.Module):
         self.output_proj = copy.deepcopy(ref.output_proj)
 
     def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
-                feats: list[torch.Tensor]) -> torch.Tensor:
+                feats: list[torch.Tensor], scale: torch.Tensor) -> torch.Tensor:
         """query [1, Q, C]; anchors_uv [1, N, Q, A, 2]; anchors_valid [1, N, Q, A]; feats: per level
-        [N, C, h, w]. Returns [1, Q, C]."""
+        [N, C, h, w]; `scale` is folded into the grid weights at construction. Returns [1, Q, C]."""
         C, H, L, A, P = self.C, self.H, self.L, self.A, self.P
         N, Q = anchors_uv.shape[1], query.shape[1]
         c = C // H
@@ -164,7 +167,7 @@ def runtime_form(model: MCOP) -> MCOP:
     W, H = fast.cfg.image_size
     shapes = level_shapes(fast, (H, W))
     for layer in fast.safe.layers:
-        layer.image_attn = FastVoxelImageAttention(layer.image_attn, shapes)
+        layer.image_attn = FastVoxelImageAttention(layer.image_attn, shapes, (W, H))
         layer.voxel_attn = FastCrossVoxelAttention(layer.voxel_attn)
     fast.head = FastOccupancyHead(fast.head)
     return fast

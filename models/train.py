@@ -1,4 +1,4 @@
-"""`mcop-edge train`: Adam with a cosine schedule on the synthetic benchmark, augmentation,
+"""`mcop-edge train`: AdamW with a cosine schedule on the synthetic benchmark, augmentation,
 progress with loss and ETA, checkpoints with the config inside, resume, seeds; CUDA when present
 and DistributedDataParallel under `torchrun`."""
 
@@ -25,6 +25,7 @@ from .network.config import network_config
 from .network.dmpg import DMPGConfig
 from .network.losses import LossConfig, class_weights, mcop_loss
 from .network.mcop import MCOP
+from .network.wire import WireConfig
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,10 @@ class TrainConfig:
     aar_straight_through: bool = True  # task-loss gradient through AAR's valid mask (docs/MODEL.md)
     threshold: float = 0.8  # DMPG ξ
     select: str = "dmpg"  # what peers send in training: "dmpg" (request ∩ support) or "full" (every cell)
+    wire: bool = True  # transmissions go through the wire's rounding, trimming and losses (network/wire.py)
+    wire_int8_share: float = WireConfig.int8_share
+    wire_trim_share: float = WireConfig.trim_share
+    wire_drop_share: float = WireConfig.drop_share
     epochs: int = 6
     lr: float | None = None  # default: the preset's (tiny 1e-3, paper 2e-4)
     weight_decay: float = 1e-4
@@ -101,7 +106,8 @@ def build_model(cfg: TrainConfig) -> MCOP:
 
 # TrainConfig fields a resumed run must share with the run it continues (the schedule and batch order
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
-RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs")
+RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "wire", "wire_int8_share",
+                "wire_trim_share", "wire_drop_share")
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
@@ -117,12 +123,21 @@ def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
                          + "; ".join(diffs) + "); pass the original flags or choose another --out")
 
 
-def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossConfig) -> dict[str, torch.Tensor]:
+def wire_config(cfg: TrainConfig) -> WireConfig | None:
+    """The wire a run trains through, None without `cfg.wire`."""
+    if not cfg.wire:
+        return None
+    return WireConfig(int8_share=cfg.wire_int8_share, trim_share=cfg.wire_trim_share, drop_share=cfg.wire_drop_share)
+
+
+def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossConfig,
+               wire: WireConfig | None = None) -> dict[str, torch.Tensor]:
     """Loss of one batch; `net` is the MCOP model or its DistributedDataParallel wrapper."""
-    out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab)
+    out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab, wire)
     supervision = batch["mask_swarm"] if collab else batch["mask_camera"]
     downsample = getattr(net, "module", net).cfg.query_downsample
-    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], downsample, loss_cfg)
+    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], batch["mask_swarm"], downsample,
+                     loss_cfg)
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
@@ -159,6 +174,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         torch.set_rng_state(state["torch_rng"])
     weights = class_weights(supervised_counts(data.ds, cfg.collab))
     loss_cfg = LossConfig(class_weight=weights)
+    wire = wire_config(cfg)
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=step, unit="step", desc=f"train {Path(cfg.out).name}",
@@ -181,7 +197,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 if step >= total:
                     break
                 batch = {k: v.to(device) for k, v in batch.items()}
-                losses = train_step(net, batch, cfg.collab, loss_cfg)
+                losses = train_step(net, batch, cfg.collab, loss_cfg, wire)
                 opt.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)

@@ -30,3 +30,15 @@ def blob_bytes(cells: int, channels: int, grid_cells: int, dtype: str = "fp16") 
         raise ValueError(f"cells must be in 0..{grid_cells}, got {cells}")
     scales = 4 * channels if dtype == "int8" else 0
     return HEADER_BYTES + scales + cell_bytes(cells, grid_cells) + cells * channels * VALUE_BYTES[dtype] + CRC_BYTES
+
+
+def cells_within(budget: int, channels: int, grid_cells: int, dtype: str = "fp16") -> int:
+    """The most cells one blob can carry in `budget` bytes (0 when even an empty blob is larger)."""
+    lo, hi = 0, grid_cells  # sizes grow with the cell count: the largest k with blob_bytes(k) <= budget
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if blob_bytes(mid, channels, grid_cells, dtype) <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .bev_warp import BevGeometry, warp_features, warp_mask
-from .blob_size import blob_bytes
+from .blob_size import blob_bytes, cells_within
 
 SELECTION_MODES = ("dmpg", "full")
 
@@ -56,15 +56,8 @@ def apply_budget(cells: np.ndarray, quality: np.ndarray, channels: int, budget: 
     n, grid = int(cells.sum()), cells.size
     if blob_bytes(n, channels, grid, dtype) <= budget:
         return cells
-    lo, hi = 0, n  # largest k with blob_bytes(k) <= budget: sizes grow with k
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if blob_bytes(mid, channels, grid, dtype) <= budget:
-            lo = mid
-        else:
-            hi = mid - 1
     index = np.flatnonzero(cells)
-    keep = index[np.argsort(-quality.reshape(-1)[index], kind="stable")[:lo]]
+    keep = index[np.argsort(-quality.reshape(-1)[index], kind="stable")[:cells_within(budget, channels, grid, dtype)]]
     out = np.zeros(grid, dtype=bool)
     out[keep] = True
     return out.reshape(cells.shape)

@@ -24,6 +24,16 @@ def _on_off(text: str) -> bool:
     return text == "on"
 
 
+def _share(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a share between 0 and 1, got {text!r}")
+    return v
+
+
 def _unit_float(text: str) -> float:
     try:
         v = float(text)
@@ -51,6 +61,15 @@ def _add_train(sub) -> None:
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
     p.add_argument("--select", default="dmpg", choices=["dmpg", "full"],
                    help="what peers send in training: dmpg (default) or full (every cell; the DMPG ablation)")
+    p.add_argument("--wire", type=_on_off, default=True, metavar="on|off",
+                   help="on (default): every transmission in training is rounded, sometimes trimmed to a random byte "
+                        "budget, sometimes lost, as on the drone (docs/MODEL.md)")
+    p.add_argument("--wire-int8", type=_share, default=0.25, metavar="SHARE",
+                   help="share of transmissions rounded to int8, the rest to fp16 (default 0.25)")
+    p.add_argument("--wire-trim", type=_share, default=0.25, metavar="SHARE",
+                   help="share trimmed to a byte budget drawn between an empty and the full blob (default 0.25)")
+    p.add_argument("--wire-drop", type=_share, default=0.1, metavar="SHARE",
+                   help="share of transmissions that never arrive (default 0.1)")
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
     p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
@@ -68,7 +87,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, threshold=args.threshold,
-                         select=args.select, epochs=args.epochs, lr=args.lr, batch_frames=args.batch_frames,
+                         select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,
+                         wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,
+                         lr=args.lr, batch_frames=args.batch_frames,
                          seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
     if (Path(args.out) / "last.pt").exists() and not args.resume:
         raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "

@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+FIRST_LEVEL_STRIDE = 8  # the FPN's first level; each further level halves the resolution
+
 
 def _shortcut(in_ch: int, out_ch: int, stride: int, norm_layer: type[nn.Module]) -> nn.Module | None:
     """The projection of a residual block's input when its shape changes (torchvision's `downsample`)."""

@@ -1,5 +1,14 @@
 """MCOP losses: focal loss on semantics inside the supervision mask, L1 on what is transmitted
-(λ), BCE on the auxiliary occupancy logit (AAR) and on the perception map (DMPG)."""
+(λ), BCE on the auxiliary occupancy logit (AAR) and on the perception map (DMPG).
+
+The perception map's target is, per BEV pillar, the share of its *observable* voxels (those some
+UAV of the swarm sees, `mask_swarm`) that this UAV's cameras see (`mask_camera`). Voxels inside
+solids are observable by nobody, so a building pillar whose roof and walls this UAV sees scores 1,
+as a ground pillar does; a pillar nobody observes scores 0 (docs/MODEL.md, "Perception map").
+
+L_com is a magnitude penalty on the transmitted values: the bytes on the wire depend on the number
+of cells sent, which ξ, the request and the byte budget set, not on the values (docs/MODEL.md).
+"""
 
 from __future__ import annotations
 
@@ -53,18 +62,23 @@ def coarse_occupancy(semantics: torch.Tensor, observed: torch.Tensor,
     return occ.permute(0, 3, 2, 1), known.permute(0, 3, 2, 1)
 
 
-def observed_share(observed: torch.Tensor, downsample: tuple[int, int, int]) -> torch.Tensor:
-    """Share of the voxels of each BEV cell's pillar that are observed: [M, X, Y, Z] → [M, Y', X']."""
+def observed_share(seen: torch.Tensor, observable: torch.Tensor, downsample: tuple[int, int, int]) -> torch.Tensor:
+    """Share of the observable voxels of each BEV cell's pillar that are seen, 0 where none is
+    observable: seen, observable bool [M, X, Y, Z] → [M, Y', X'] in [0, 1]."""
     dx, dy, _ = downsample
-    M, X, Y, Z = observed.shape
-    return observed.float().view(M, X // dx, dx, Y // dy, dy, Z).mean((2, 4, 5)).transpose(1, 2)
+    M, X, Y, Z = seen.shape
+    blocks = (M, X // dx, dx, Y // dy, dy, Z)
+    hits = (seen & observable).float().view(blocks).sum((2, 4, 5))  # [M, X', Y']
+    total = observable.float().view(blocks).sum((2, 4, 5))
+    return (hits / total.clamp(min=1.0)).transpose(1, 2)
 
 
 def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision: torch.Tensor,
-              mask_camera: torch.Tensor, downsample: tuple[int, int, int], cfg: LossConfig) -> dict[str, torch.Tensor]:
+              mask_camera: torch.Tensor, mask_swarm: torch.Tensor, downsample: tuple[int, int, int],
+              cfg: LossConfig) -> dict[str, torch.Tensor]:
     """out: MCOP.forward's dict for B frames × K UAVs; semantics uint8 [B, K, X, Y, Z]; supervision
-    bool [B, K, X, Y, Z] (mask_swarm when collaborating, mask_camera alone); mask_camera for the
-    perception target. Returns the total and each term."""
+    bool [B, K, X, Y, Z] (mask_swarm when collaborating, mask_camera alone); mask_camera and
+    mask_swarm [B, K, X, Y, Z] for the perception target. Returns the total and each term."""
     logits = out["logits"].flatten(0, 1)  # [M, classes, Z, Y, X]
     sem = semantics.flatten(0, 1).long()
     target = sem.permute(0, 3, 2, 1)  # [M, Z, Y, X]
@@ -76,8 +90,8 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     occ_logits = out["occupancy_logits"].flatten(0, 1)
     occ = (F.binary_cross_entropy_with_logits(occ_logits, occ_t.float(), reduction="none") * known).sum() \
         / known.sum().clamp(min=1)
-    cam_share = observed_share(cameras, downsample)
-    perception = F.binary_cross_entropy_with_logits(out["perception_logits"].flatten(0, 1), cam_share)
+    seen_share = observed_share(cameras, mask_swarm.flatten(0, 1), downsample)
+    perception = F.binary_cross_entropy_with_logits(out["perception_logits"].flatten(0, 1), seen_share)
     com = out["transmitted"].abs().mean() if out["transmitted"].numel() else logits.new_zeros(())
     total = seg + cfg.communication_weight * com + cfg.occupancy_weight * occ + cfg.perception_weight * perception
     return {"loss": total, "seg": seg.detach(), "com": com.detach(), "occupancy": occ.detach(),

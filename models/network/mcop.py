@@ -8,12 +8,14 @@ from torch import nn
 
 from mcop_edge.runtime.bev_warp import BevGeometry
 
+from . import bev_warp
 from .aar import AAR
 from .backbone import FPN, ResNet
 from .cafi import CAFI, OccupancyHead, aggregate
 from .config import MCOPConfig
 from .dmpg import DMPG
 from .safe import SAFE, SAFEConfig
+from .wire import WireConfig, transmit
 
 
 class MCOP(nn.Module):
@@ -63,10 +65,13 @@ class MCOP(nn.Module):
 
     # ---- training: the whole swarm ----------------------------------------------------------------
     def forward(self, images: torch.Tensor, ego_to_pixel: torch.Tensor, world_from_ego: torch.Tensor,
-                altitude: torch.Tensor, collaborate: bool = True) -> dict[str, torch.Tensor]:
+                altitude: torch.Tensor, collaborate: bool = True,
+                wire: WireConfig | None = None) -> dict[str, torch.Tensor]:
         """images [B, K, N, H, W, 3], ego_to_pixel [B, K, N, 4, 4], world_from_ego [B, K, 4, 4],
         altitude [B, K]. Every UAV is an ego whose peers are the other K-1 (none without
-        `collaborate`). Returns logits [B, K, classes, Z, Y, X] and the auxiliary outputs."""
+        `collaborate`); with `wire`, in training mode, each transmission goes through the wire's
+        rounding, trimming and losses (wire.py). Returns logits [B, K, classes, Z, Y, X] and the
+        auxiliary outputs."""
         B, K = images.shape[:2]
         enc = self.encode(images.flatten(0, 1), ego_to_pixel.flatten(0, 1))
         masks = self.mask(enc["bev_feat"], altitude.flatten(0, 1))
@@ -74,14 +79,18 @@ class MCOP(nn.Module):
         bev = enc["bev_feat"].unflatten(0, (B, K))
         support = masks["support"].unflatten(0, (B, K))
         request = masks["request"].unflatten(0, (B, K))
+        quality = masks["quality"].unflatten(0, (B, K))
+        wire = wire if self.training else None
         logits, sent, cells_sent = [], [], []
         for k in range(K):
             feats, cells = [], []
             for j in range(K) if collaborate else []:
                 if j == k:
                     continue
-                f, c = self.dmpg.select(bev[:, j], support[:, j], request[:, k],
-                                        planar_src_from_dst(world_from_ego[:, k], world_from_ego[:, j]))
+                A = planar_src_from_dst(world_from_ego[:, k], world_from_ego[:, j])
+                f, c = self.dmpg.select(bev[:, j], support[:, j], request[:, k], A)
+                if wire is not None:
+                    f, c = transmit(f, c, bev_warp.warp_features(quality[:, j, None], self.bev_geometry, A)[:, 0], wire)
                 feats.append(f)
                 cells.append(c)
             received, received_mask = aggregate(feats, cells, bev[:, k])

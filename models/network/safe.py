@@ -16,6 +16,7 @@ from torch import nn
 
 from mcop_edge.runtime.grid import EgoGrid
 
+from .backbone import FIRST_LEVEL_STRIDE
 from .deform_attn import MSDeformAttn, ms_deform_attn
 
 
@@ -65,6 +66,16 @@ def project_anchors(anchors_ego: torch.Tensor, ego_to_pixel: torch.Tensor, image
     return norm.view(B, N, Q, A, 2), valid.view(B, N, Q, A)
 
 
+def level_scale(image_size: tuple[int, int], level_shapes: list[tuple[int, int]],
+                first_stride: int = FIRST_LEVEL_STRIDE) -> torch.Tensor:
+    """Per FPN level, (x, y) factors [L, 2] from image-normalised coordinates to the level's own:
+    a level of (h, w) cells at stride s covers w·s × h·s pixels, more than a W × H image whose sides
+    are not multiples of s (1600 × 900 at stride 64: 960 rows of 900). 1 where the sides divide."""
+    W, H = image_size
+    rows = [(W / (w * first_stride * 2**i), H / (h * first_stride * 2**i)) for i, (h, w) in enumerate(level_shapes)]
+    return torch.tensor(rows, dtype=torch.float32)
+
+
 class VoxelImageAttention(nn.Module):
     """Each voxel query samples every camera's multi-scale features around the projections of its
     anchors; anchors a camera does not see get zero weight, and the result is averaged over the
@@ -86,9 +97,9 @@ class VoxelImageAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.bias)
 
     def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
-                feats: list[torch.Tensor]) -> torch.Tensor:
-        """query [B, Q, C]; anchors_uv [B, N, Q, A, 2]; anchors_valid [B, N, Q, A]; feats: per level
-        [B·N, C, h, w]. Returns [B, Q, C]."""
+                feats: list[torch.Tensor], scale: torch.Tensor) -> torch.Tensor:
+        """query [B, Q, C]; anchors_uv [B, N, Q, A, 2] normalised to the image; anchors_valid
+        [B, N, Q, A]; feats: per level [B·N, C, h, w]; scale [L, 2] from `level_scale`. Returns [B, Q, C]."""
         cfg = self.cfg
         B, Q, C = query.shape
         N = anchors_uv.shape[1]
@@ -98,7 +109,7 @@ class VoxelImageAttention(nn.Module):
         value = self.value_proj(value).view(B * N, -1, H, C // H)  # [B·N, ΣHW, heads, c]
         sizes = torch.tensor([[w, h] for h, w in shapes], dtype=query.dtype, device=query.device)  # [L, 2]
         offsets = self.sampling_offsets(query).view(B, 1, Q, H, L, A, P, 2) / sizes[:, None, None, :]
-        ref = anchors_uv.view(B, N, Q, 1, 1, A, 1, 2)
+        ref = anchors_uv.view(B, N, Q, 1, 1, A, 1, 2) * scale.to(query.dtype).view(1, 1, 1, 1, L, 1, 1, 2)
         loc = (ref + offsets).view(B * N, Q, H, L, A * P, 2)  # [B·N, Q, heads, L, A·P, 2]
         weights = self.attention_weights(query).view(B, 1, Q, H, L * A * P).softmax(-1)
         seen = anchors_valid.view(B, N, Q, 1, 1, A, 1).to(query.dtype)
@@ -136,8 +147,8 @@ class SAFELayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(C, cfg.ffn_dims), nn.ReLU(inplace=True), nn.Linear(cfg.ffn_dims, C))
         self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
 
-    def forward(self, query, anchors_uv, anchors_valid, feats):
-        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats))
+    def forward(self, query, anchors_uv, anchors_valid, feats, scale):
+        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats, scale))
         query = self.norms[1](query + self.voxel_attn(query))
         return self.norms[2](query + self.ffn(query))
 
@@ -159,7 +170,8 @@ class SAFE(nn.Module):
         X, Y, Z = self.cfg.query_grid.shape
         B = ego_to_pixel.shape[0]
         uv, valid = project_anchors(self.anchors, ego_to_pixel, image_size)
+        scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats]).to(uv.device)
         query = self.queries[None].expand(B, -1, -1)
         for layer in self.layers:
-            query = layer(query, uv, valid, feats)
+            query = layer(query, uv, valid, feats, scale)
         return query.transpose(1, 2).reshape(B, -1, Z, Y, X)  # F_occ [B, C, Z', Y', X']

@@ -52,7 +52,19 @@ def test_torch_warp_equals_the_runtime_warp(seed):
     assert np.allclose(got, ref, atol=1e-9)
     ref_m = RW.warp_mask(mask, GEOM, A)
     got_m = TW.warp_mask(torch.tensor(mask)[None], GEOM, At)[0].numpy() > 0.5
-    assert (got_m != ref_m).mean() < 0.01  # ties at exact half-cells may round differently
+    assert np.array_equal(got_m, ref_m)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_masks_round_half_cells_the_same_way_in_both_paths(dtype):
+    """A peer exactly half a cell away puts every sample on a tie: both paths take floor(x + 0.5)
+    (grid_sample's nearest mode, half to even, would differ on every other column)."""
+    mask = np.random.default_rng(7).random((16, 16)) > 0.5
+    A = affine([0, 0, 0], 0.0, [1.0, -1.0, 0], 0.0)  # 1 m = half a 2 m cell along x and y
+    ref = RW.warp_mask(mask, GEOM, A)
+    got = TW.warp_mask(torch.tensor(mask)[None], GEOM, torch.tensor(A, dtype=dtype)[None])[0].numpy() > 0.5
+    assert np.array_equal(got, ref)
+    assert np.array_equal(ref[:-1, :], mask[1:, :])  # the tie goes up: receiver row iy reads sender row iy + 1
 
 
 def test_torch_warp_is_differentiable():

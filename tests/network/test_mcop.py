@@ -123,7 +123,7 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
 
     def loss():
         out = model(b["images"], b["ego_to_pixel"], b["world_from_ego"], b["altitude"], True)
-        return mcop_loss(out, b["semantics"], b["mask_swarm"], b["mask_camera"], (2, 2, 4), cfg)
+        return mcop_loss(out, b["semantics"], b["mask_swarm"], b["mask_camera"], b["mask_swarm"], (2, 2, 4), cfg)
 
     model.train()
     first = loss()

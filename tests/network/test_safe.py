@@ -1,9 +1,18 @@
 """SAFE: anchor projection, the camera gate of Voxel-Image Attention, shapes and gradients."""
 
 import numpy as np
+import pytest
 import torch
 
-from mcop_edge.models.network.safe import SAFE, SAFEConfig, VoxelImageAttention, anchor_points, project_anchors
+from mcop_edge.models.network.config import PRESETS
+from mcop_edge.models.network.safe import (
+    SAFE,
+    SAFEConfig,
+    VoxelImageAttention,
+    anchor_points,
+    level_scale,
+    project_anchors,
+)
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.grid import EgoGrid
 
@@ -48,14 +57,15 @@ def test_a_camera_that_sees_nothing_contributes_nothing():
     uv = torch.rand(1, 2, 128, 4, 2)
     valid = torch.zeros(1, 2, 128, 4, dtype=torch.bool)
     valid[:, 0] = True  # camera 0 sees every anchor, camera 1 none
-    both = via(query, uv, valid, feats)
+    ONE = torch.ones(2, 2)
+    both = via(query, uv, valid, feats, ONE)
     feats_noise = [f.clone() for f in feats]
     for f in feats_noise:
         f[1] = torch.randn_like(f[1]) * 100  # change what camera 1 sees
-    assert torch.allclose(both, via(query, uv, valid, feats_noise), atol=1e-5)
-    only0 = via(query, uv[:, :1], valid[:, :1], [f[:1] for f in feats])
+    assert torch.allclose(both, via(query, uv, valid, feats_noise, ONE), atol=1e-5)
+    only0 = via(query, uv[:, :1], valid[:, :1], [f[:1] for f in feats], ONE)
     assert torch.allclose(both, only0, atol=1e-5)  # the average is over cameras that see the query
-    none = via(query, uv, torch.zeros_like(valid), feats)
+    none = via(query, uv, torch.zeros_like(valid), feats, ONE)
     assert torch.allclose(none, via.output_proj.bias.expand_as(none), atol=1e-6)
 
 
@@ -70,3 +80,60 @@ def test_safe_shapes_and_gradients_reach_queries_and_features():
     occ.square().mean().backward()
     assert safe.queries.grad.abs().sum() > 0
     assert all(f.grad.abs().sum() > 0 for f in feats)
+
+
+def coordinate_maps(level_shapes, stride=8):
+    """Per level [1, 2, h, w]: each feature cell's centre in image pixels (x, y), centres at integers."""
+    maps = []
+    for i, (h, w) in enumerate(level_shapes):
+        s = stride * 2**i
+        ys, xs = torch.meshgrid((torch.arange(h) + 0.5) * s - 0.5, (torch.arange(w) + 0.5) * s - 0.5, indexing="ij")
+        maps.append(torch.stack([xs, ys])[None].float())
+    return maps
+
+
+def registration_probe(levels: int) -> VoxelImageAttention:
+    """Voxel-Image Attention that returns the mean over levels of the sampled (x, y) pixel maps:
+    identity projections, no offsets, uniform weights."""
+    via = VoxelImageAttention(SAFEConfig(query_grid=GRID, embed_dims=2, num_heads=1, num_levels=levels,
+                                         anchors=1, image_points=1))
+    with torch.no_grad():
+        for lin in (via.value_proj, via.output_proj):
+            lin.weight.copy_(torch.eye(2))
+            lin.bias.zero_()
+        via.sampling_offsets.bias.zero_()
+    return via
+
+
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+def test_every_level_is_registered_with_the_image(preset):
+    """A pixel's position read back from every FPN level's own map of pixel centres is that pixel:
+    holds when the image sides are not multiples of the strides (the paper's 1600 × 900)."""
+    from mcop_edge.export.runtime_forms import FastVoxelImageAttention
+
+    cfg = PRESETS[preset]
+    W, H = cfg.image_size
+    L = cfg.num_levels
+    shapes = [(-(-H // (8 * 2**i)), -(-W // (8 * 2**i))) for i in range(L)]  # ceil, as the strided convs give
+    # pixels between the first and last cell centres of every level, where bilinear sampling is exact
+    pixels = torch.tensor([[W * 0.3, H * 0.2], [W * 0.5, H * 0.55], [W * 0.7, H * 0.85]])
+    uv = ((pixels + 0.5) / torch.tensor([W, H], dtype=torch.float32)).view(1, 1, 3, 1, 2)
+    valid = torch.ones(1, 1, 3, 1, dtype=torch.bool)
+    query = torch.zeros(1, 3, 2)
+    feats = coordinate_maps(shapes)
+    scale = level_scale((W, H), shapes)
+    via = registration_probe(L)
+    got = via(query, uv, valid, feats, scale)[0]
+    assert torch.allclose(got, pixels, atol=1e-2), (got, pixels)
+    fast = FastVoxelImageAttention(via, shapes, (W, H))
+    assert torch.allclose(fast(query, uv, valid, feats, scale)[0], pixels, atol=1e-2)
+    if preset == "paper":  # without the per-level scale the bottom row drifts by most of a stride-64 cell
+        drift = (via(query, uv, valid, feats, torch.ones(L, 2))[0] - pixels).abs().max()
+        assert drift > 5.0
+
+
+def test_level_scale_is_one_where_the_strides_divide_the_image():
+    assert torch.equal(level_scale((256, 128), [(16, 32), (8, 16), (4, 8)]), torch.ones(3, 2))
+    k = level_scale((1600, 900), [(113, 200), (57, 100), (29, 50), (15, 25)])
+    assert torch.allclose(k[:, 1], torch.tensor([900 / 904, 900 / 912, 900 / 928, 900 / 960]))
+    assert torch.equal(k[:, 0], torch.ones(4))
