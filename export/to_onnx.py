@@ -125,7 +125,8 @@ def export(cfg: ExportConfig, log=print) -> dict:
             reduced = precision.convert(tmp, cfg, meta, io, log)
             structure = {name: verify.check_graph(tmp / f"{name}.onnx") for name in GRAPH_NAMES}
             manifest = _manifest(meta, io, tmp, cfg.precision)  # new files: new metadata, sizes and sha256
-        manifest["parity"] = {**parity, "rel_tol": verify.REL_TOL, "label_agreement_min": verify.LABEL_AGREEMENT,
+        manifest["parity"] = {**parity, "rel_tol": verify.REL_TOL, "wire_rel_tol": verify.WIRE_REL_TOL,
+                              "quality_tol": verify.QUALITY_TOL, "label_agreement_min": verify.LABEL_AGREEMENT,
                               "graphs": "fp32" if cfg.precision != "fp32" else "these"}
         if reduced:
             manifest["precision_check"] = reduced
@@ -277,12 +278,14 @@ def summary(manifest: dict, out: str) -> str:
     ws, wc = manifest["parity"]["worst_stage"], manifest["parity"].get("worst_chain")
     lines.append(f"parity (worst of {len(manifest['parity']['stage'])} inputs): bev_feat rel err "
                  f"{ws['bev_feat_rel_err']:.1e}, fusion logits rel err {ws['logits_rel_err']:.1e}, "
-                 f"labels identical {100 * ws['label_agreement']:.3f} %")
+                 f"labels identical {100 * ws['label_agreement']:.3f} %, quality abs err {ws['quality_abs_err']:.1e}, "
+                 f"support identical {100 * ws['support_agreement']:.3f} %")
     if wc:
         lines.append(f"chain vs torch forward (worst of {len(manifest['parity']['chain'])} swarm frames): labels "
                      f"identical alone {100 * wc['alone_label_agreement']:.3f} %, with peers "
                      f"{100 * wc['collaborative_label_agreement']:.3f} %, transmitted cells "
-                     f"{100 * wc['cells_agreement']:.3f} %")
+                     f"{100 * wc['cells_agreement']:.3f} % (fewest {wc['cells_sent']:,} cells in a frame), logits rel "
+                     f"err with peers {wc['collaborative_logits_rel_err']:.1e}")
     for provider, p in manifest["parity"].get("provider_graphs", {}).items():
         files = ", ".join(g["file"] for g in manifest["provider_graphs"][provider].values())
         w = p["worst_stage"]

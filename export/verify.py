@@ -19,13 +19,18 @@ import torch
 
 from mcop_edge.models.data.frame import SwarmFrame
 from mcop_edge.models.network.mcop import MCOP
+from mcop_edge.models.network.wire import FP16_WIRE
 from mcop_edge.runtime import geometry as geo
 from mcop_edge.runtime.engine import Engine
 from mcop_edge.runtime.pipeline import predict_swarm
 
 ALLOWED_DOMAINS = ("", "ai.onnx")
-REL_TOL = 1e-4  # max relative error of bev_feat and fusion logits (fp32)
-LABEL_AGREEMENT = 0.999  # share of voxel labels that must be identical
+REL_TOL = 1e-4  # max relative error of bev_feat and fusion logits (fp32), and of the chain's alone
+# the chain's logits with peers: both sides round the blobs to fp16, and fp32 noise moves a few
+# values across an fp16 rounding step (measured 1e-5 to 3e-5 on the bundled model)
+WIRE_REL_TOL = 1e-3
+QUALITY_TOL = 1e-4  # max absolute error of the mask graph's quality (in [0, 1])
+LABEL_AGREEMENT = 0.999  # share of voxel labels, support cells and transmitted cells that must be identical
 
 
 class ExportError(RuntimeError):
@@ -136,15 +141,15 @@ def stage_parity(model: MCOP, engine: Engine, images: np.ndarray, ego_to_pixel: 
 
 
 def chain_parity(model: MCOP, engine: Engine, frame: SwarmFrame) -> dict:
-    """The three graphs with the runtime's selection and aggregation against `MCOP.forward` on one
-    swarm frame, alone and with peers."""
+    """The three graphs with the runtime's selection, fp16 blobs and aggregation against
+    `MCOP.forward` through the same fp16 wire, on one swarm frame, alone and with peers."""
     args = (torch.from_numpy(frame.images)[None], torch.from_numpy(frame.ego_to_pixel).float()[None],
             torch.from_numpy(frame.world_from_ego).float()[None],
             torch.from_numpy(frame.altitude.astype(np.float32))[None])
     out = {}
     for collaborate in (False, True):
         with torch.no_grad():
-            ref = model(*args, collaborate=collaborate)
+            ref = model(*args, collaborate=collaborate, wire=FP16_WIRE)
         logits_ref = ref["logits"][0].permute(0, 4, 3, 2, 1).numpy()  # [K, X, Y, Z, classes]
         got = predict_swarm(engine, frame.images, frame.ego_to_pixel.astype(np.float32), frame.world_from_ego,
                             frame.altitude, collaborate, outputs=("labels", "logits"))
@@ -157,21 +162,29 @@ def chain_parity(model: MCOP, engine: Engine, frame: SwarmFrame) -> dict:
             cells_ref = ref["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'] in ego-major order
             cells = np.concatenate([g["cells"] for g in got])
             out["cells_agreement"] = float((cells == cells_ref).mean())
+            out["cells_sent"] = int(cells.sum())
     return out
 
 
 def worst(reports: list[dict]) -> dict:
     """Element-wise worst case over several reports (max of errors, min of agreements)."""
     keys = reports[0].keys()
-    return {k: (min if "agreement" in k else max)(r[k] for r in reports) for k in keys}
+    return {k: (min if "agreement" in k or k == "cells_sent" else max)(r[k] for r in reports) for k in keys}
 
 
 def parity_failures(stage: dict, chain: dict | None) -> list[str]:
+    """What in the worst stage and chain reports breaks a tolerance, as sentences (empty: all pass)."""
     fails = []
-    for k in ("bev_feat_rel_err", "logits_rel_err"):
-        if not stage[k] < REL_TOL:
-            fails.append(f"{k} {stage[k]:.2e} ≥ {REL_TOL:.0e}")
-    agreements = {k: v for k, v in {**stage, **(chain or {})}.items() if k.endswith("label_agreement")}
+    errors = {k: (stage[k], REL_TOL) for k in ("bev_feat_rel_err", "logits_rel_err")}
+    if chain is not None:
+        errors |= {"alone_logits_rel_err": (chain["alone_logits_rel_err"], REL_TOL),
+                   "collaborative_logits_rel_err": (chain["collaborative_logits_rel_err"], WIRE_REL_TOL)}
+    for k, (v, tol) in errors.items():
+        if not v < tol:
+            fails.append(f"{k} {v:.2e} ≥ {tol:.0e}")
+    if not stage["quality_abs_err"] < QUALITY_TOL:
+        fails.append(f"quality_abs_err {stage['quality_abs_err']:.2e} ≥ {QUALITY_TOL:.0e}")
+    agreements = {k: v for k, v in {**stage, **(chain or {})}.items() if k.endswith("agreement")}
     for k, v in agreements.items():
         if not v >= LABEL_AGREEMENT:
             fails.append(f"{k} {v:.5f} < {LABEL_AGREEMENT}")

@@ -69,8 +69,9 @@ class MCOP(nn.Module):
                 wire: WireConfig | None = None) -> dict[str, torch.Tensor]:
         """images [B, K, N, H, W, 3], ego_to_pixel [B, K, N, 4, 4], world_from_ego [B, K, 4, 4],
         altitude [B, K]. Every UAV is an ego whose peers are the other K-1 (none without
-        `collaborate`); with `wire`, in training mode, each transmission goes through the wire's
-        rounding, trimming and losses (wire.py). Returns logits [B, K, classes, Z, Y, X] and the
+        `collaborate`); with `wire` each transmission goes through the wire's rounding, trimming
+        and losses (wire.py): training passes one, and the export's parity passes `FP16_WIRE`, which
+        rounds as the daemons' default does. Returns logits [B, K, classes, Z, Y, X] and the
         auxiliary outputs."""
         B, K = images.shape[:2]
         enc = self.encode(images.flatten(0, 1), ego_to_pixel.flatten(0, 1))
@@ -80,7 +81,6 @@ class MCOP(nn.Module):
         support = masks["support"].unflatten(0, (B, K))
         request = masks["request"].unflatten(0, (B, K))
         quality = masks["quality"].unflatten(0, (B, K))
-        wire = wire if self.training else None
         logits, sent, cells_sent = [], [], []
         for k in range(K):
             feats, cells = [], []

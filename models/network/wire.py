@@ -34,6 +34,9 @@ class WireConfig:
                 raise ValueError(f"wire {name} must be in [0, 1], got {getattr(self, name)}")
 
 
+FP16_WIRE = WireConfig(int8_share=0.0, trim_share=0.0, drop_share=0.0)  # every blob fp16, whole, delivered
+
+
 def straight_through(x: torch.Tensor, rounded: torch.Tensor) -> torch.Tensor:
     """`rounded` in the forward, the identity's gradient in the backward."""
     return x + (rounded - x).detach()

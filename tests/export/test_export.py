@@ -20,6 +20,7 @@ from mcop_edge.export.to_onnx import ExportConfig, export, model_fingerprint
 from mcop_edge.models.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_model, read_checkpoint, save_checkpoint
 from mcop_edge.models.data.reader import SynthDataset
 from mcop_edge.models.network.config import network_config
+from mcop_edge.models.network.dmpg import DMPGConfig
 from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.manifest import GRAPH_NAMES, ModelError
@@ -32,9 +33,12 @@ ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32"}
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
+    """A random-init tiny model whose ξ is low enough that peers transmit (at 0.8 an untrained
+    perception map supports no cell, and "with peers" would equal "alone"; at 0.65 the near half of the
+    grid is supported and the far half requested)."""
     torch.manual_seed(3)
     path = tmp_path_factory.mktemp("ckpt") / "model.pt"
-    save_checkpoint(path, MCOP(network_config("tiny")).eval(), step=0)
+    save_checkpoint(path, MCOP(network_config("tiny", dmpg=DMPGConfig(threshold=0.65))).eval(), step=0)
     return path
 
 
@@ -88,7 +92,7 @@ def test_manifest_matches_the_graphs(exported):
         props = {p.key: p.value for p in onnx.load(str(out / spec["file"])).metadata_props}
         assert props["mcop_edge.graph"] == name and props["mcop_edge.preset"] == "tiny"
         assert props["mcop_edge.model_fingerprint"] == manifest["model_fingerprint"]
-        assert json.loads(props["mcop_edge.quality"])["threshold"] == 0.8
+        assert json.loads(props["mcop_edge.quality"])["threshold"] == 0.65  # the fixture's ξ
         assert [c["name"] for c in json.loads(props["mcop_edge.classes"])][-1] == "free"
     assert manifest["cameras"]["names"] == ["front"] and manifest["cameras"]["image_size"] == [256, 128]
     enc = manifest["graphs"]["encoder"]["inputs"]
@@ -104,6 +108,10 @@ def test_parity_report_within_tolerance(exported):
     assert p["worst_stage"]["label_agreement"] >= 0.999
     assert p["worst_chain"]["collaborative_label_agreement"] >= 0.999
     assert p["worst_chain"]["cells_agreement"] >= 0.999
+    assert p["worst_chain"]["cells_sent"] > 50  # the collaborative parity is not vacuous
+    assert p["worst_chain"]["collaborative_logits_rel_err"] < 1e-3
+    assert p["worst_chain"]["alone_logits_rel_err"] < 1e-4
+    assert p["worst_stage"]["quality_abs_err"] < 1e-4 and p["worst_stage"]["support_agreement"] >= 0.999
 
 
 def test_graph_chain_equals_torch_forward(exported, checkpoint, val_bench):
@@ -197,8 +205,14 @@ def test_engine_validates_inputs(exported):
 def test_failed_export_keeps_the_previous_one(exported, checkpoint, tmp_path, monkeypatch):
     out = _copy(exported[0], tmp_path / "model")
     before = {f.name: f.read_bytes() for f in out.iterdir()}
-    monkeypatch.setattr(verify, "REL_TOL", 0.0)  # no graph can meet a zero tolerance
-    with pytest.raises(verify.ExportError, match="parity failed"):
+    from mcop_edge.export.graphs import MaskGraph
+
+    def doubled_altitude(self, bev_feat, altitude):  # a broken mask graph: the other graphs are right
+        out = self.model.mask(bev_feat[None], altitude * 2)
+        return out["quality"][0], out["support"][0].to(torch.uint8), out["request"][0].to(torch.uint8)
+
+    monkeypatch.setattr(MaskGraph, "forward", doubled_altitude)
+    with pytest.raises(verify.ExportError, match="parity failed: quality_abs_err"):
         export(ExportConfig(checkpoint=str(checkpoint), out=str(out)), log=lambda *_: None)
     assert {f.name: f.read_bytes() for f in out.iterdir()} == before
 
@@ -315,3 +329,22 @@ def test_openvino_provider_matches_the_cpu_provider_in_f32():
     fa = cpu.fuse(a["occ_feat"], np.zeros((8, 32, 32), np.float32), np.zeros((32, 32), bool), ("labels", "logits"))
     fb = ov.fuse(a["occ_feat"], np.zeros((8, 32, 32), np.float32), np.zeros((32, 32), bool), ("labels", "logits"))
     assert verify.rel_err(fb["logits"], fa["logits"]) < 1e-4 and (fa["labels"] == fb["labels"]).mean() > 0.999
+
+
+def test_every_reported_figure_is_gated():
+    stage = {"occ_feat_rel_err": 0.0, "bev_feat_rel_err": 0.0, "quality_abs_err": 0.0, "support_agreement": 1.0,
+             "logits_rel_err": 0.0, "label_agreement": 1.0}
+    chain = {"alone_logits_rel_err": 0.0, "alone_label_agreement": 1.0, "collaborative_logits_rel_err": 0.0,
+             "collaborative_label_agreement": 1.0, "cells_agreement": 1.0, "cells_sent": 10}
+    assert verify.parity_failures(stage, chain) == []
+    broken = {"bev_feat_rel_err": 1e-3, "logits_rel_err": 1e-3, "quality_abs_err": 0.01, "support_agreement": 0.99,
+              "label_agreement": 0.99}
+    for k, v in broken.items():
+        fails = verify.parity_failures({**stage, k: v}, chain)
+        assert len(fails) == 1 and fails[0].startswith(k), (k, fails)
+    broken = {"alone_logits_rel_err": 1e-3, "collaborative_logits_rel_err": 2e-3, "alone_label_agreement": 0.99,
+              "collaborative_label_agreement": 0.99, "cells_agreement": 0.99}
+    for k, v in broken.items():
+        fails = verify.parity_failures(stage, {**chain, k: v})
+        assert len(fails) == 1 and fails[0].startswith(k), (k, fails)
+    assert verify.parity_failures(stage, {**chain, "collaborative_logits_rel_err": 5e-4}) == []  # fp16 on the wire

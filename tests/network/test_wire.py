@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from mcop_edge.models.network.dmpg import DMPGConfig
-from mcop_edge.models.network.wire import WireConfig, keep_best, round_fp16, round_int8, transmit
+from mcop_edge.models.network.wire import FP16_WIRE, WireConfig, keep_best, round_fp16, round_int8, transmit
 from mcop_edge.runtime import codec
 from mcop_edge.runtime.blob_size import blob_bytes
 from mcop_edge.runtime.collab import apply_budget
@@ -64,18 +64,19 @@ def test_transmit_drops_trims_and_rounds_at_the_configured_shares():
     assert not torch.equal(out_f[kept], f[kept]) and torch.allclose(out_f[kept], f[kept], atol=0.1)
 
 
-def test_no_wire_in_eval_mode_and_off_by_default():
+def test_the_fp16_wire_only_rounds():
     from mcop_edge.models.network.mcop import MCOP
     from tests.network.test_mcop import micro, swarm_batch
 
     torch.manual_seed(0)
-    model = MCOP(micro()).eval()
+    model = MCOP(micro(dmpg=DMPGConfig(mode="full"))).eval()
     b = swarm_batch()
     args = (b["images"], b["ego_to_pixel"], b["world_from_ego"], b["altitude"], True)
     with torch.no_grad():
-        plain = model(*args)["logits"]
-        wired = model(*args, WireConfig(drop_share=1.0))["logits"]
-    assert torch.equal(plain, wired)
+        plain, wired = model(*args), model(*args, FP16_WIRE)
+    assert torch.equal(plain["transmitted_cells"], wired["transmitted_cells"])
+    assert torch.equal(wired["transmitted"], plain["transmitted"].half().float())
+    assert not torch.equal(plain["logits"], wired["logits"])
 
 
 @pytest.mark.parametrize("name", ["int8_share", "trim_share", "drop_share"])
