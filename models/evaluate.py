@@ -13,6 +13,7 @@ from mcop_edge.runtime.blob_size import blob_bytes
 from mcop_edge.runtime.miou import OccupancyMetrics
 
 from .checkpoint import load_model
+from .coverage import PillarCoverage, pillar_classes
 from .data.reader import SynthDataset
 from .network.mcop import MCOP, labels_xyz
 
@@ -37,6 +38,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
     single_cam, single_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
+    coverage = PillarCoverage()
     sizes: list[int] = []
     full_sizes: list[int] = []
     from tqdm import tqdm
@@ -52,10 +54,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
             alone = labels_xyz(model(*args, collaborate=False)["logits"])[0].numpy()
             out = model(*args, collaborate=True)
             together = labels_xyz(out["logits"])[0].numpy()
+            cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
             for k in range(K):
                 single_cam.update(alone[k], f.semantics[k], f.mask_camera[k])
                 single_swarm.update(alone[k], f.semantics[k], f.mask_swarm[k])
                 collab.update(together[k], f.semantics[k], f.mask_swarm[k])
+                received = cells[k * (K - 1):(k + 1) * (K - 1)].any(0)
+                coverage.update(pillar_classes(f.semantics[k], model.cfg.query_downsample),
+                                out["support"][0, k].numpy(), received)
             C = out["transmitted"].shape[2] if out["transmitted"].numel() else model.aar.out_channels
             grid_cells = int(np.prod(model.bev_geometry.shape))
             for cells in out["transmitted_cells"][0]:  # one per (ego, peer) pair
@@ -66,7 +72,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "checkpoint": cfg.checkpoint, "split": cfg.split, "frames": len(keys), "uavs": cfg.uavs,
         "dmpg_threshold": model.cfg.dmpg.threshold, "dmpg_mode": model.cfg.dmpg.mode, "compress": model.cfg.compress,
         "single_in_mask_camera": single_cam.summary(), "single_in_mask_swarm": single_swarm.summary(),
-        "collaborative_in_mask_swarm": collab.summary(),
+        "collaborative_in_mask_swarm": collab.summary(), "pillar_coverage": coverage.summary(),
         "cv_bytes": {"mean": float(sizes_arr.mean()), "p95": float(np.percentile(sizes_arr, 95)),
                      "mean_MB": float(sizes_arr.mean() / 1e6), "mean_KiB": float(sizes_arr.mean() / 1024),
                      "full_grid_bytes": int(full_sizes[0]) if full_sizes else 0, "transmissions": len(sizes)},

@@ -48,7 +48,8 @@ class TrainConfig:
     batch_frames: int = 1  # swarm frames per step (each has K UAVs)
     seed: int = 0
     augment: bool = True
-    max_steps: int | None = None  # stop early (smoke runs)
+    max_steps: int | None = None  # stop early (smoke runs, or a run to --resume); the schedule spans the epochs
+
     loader_workers: int = 1
     resume: bool = False
 
@@ -140,6 +141,11 @@ def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossCo
                      loss_cfg)
 
 
+def cosine(steps: int):
+    """The learning-rate factor at each step: a cosine from 1 to 0 over `steps`, then 0."""
+    return lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
@@ -161,8 +167,11 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     lr = cfg.lr if cfg.lr is not None else DEFAULT_LR[cfg.preset]
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(loader)
-    total = cfg.epochs * steps_per_epoch if cfg.max_steps is None else min(cfg.max_steps, cfg.epochs * steps_per_epoch)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+    # the cosine spans every epoch and --max-steps only stops early, so a run stopped and resumed
+    # follows the schedule of one that never stopped
+    schedule = cfg.epochs * steps_per_epoch
+    total = schedule if cfg.max_steps is None else min(cfg.max_steps, schedule)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(schedule))
     step, epoch0, seconds0 = 0, 0, 0.0
     if cfg.resume and (out / "last.pt").is_file():
         state = read_checkpoint(out / "last.pt")

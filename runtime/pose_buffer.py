@@ -64,6 +64,13 @@ class PoseBuffer:
         with self._lock:
             _insert(self._pos_t, self._pos_p, t, np.asarray(position_enu, dtype=np.float64), self.horizon_s)
 
+    def rates_hz(self, window_s: float = 2.0) -> dict[str, float | None]:
+        """Attitude and position samples per second over the newest `window_s` of their own
+        timestamps (the autopilot's clock, mapped), so a slow reader does not change the figure;
+        None with fewer than two samples."""
+        with self._lock:
+            return {"attitude": _rate(self._att_t, window_s), "position": _rate(self._pos_t, window_s)}
+
     def latest_time(self) -> float | None:
         """Local time of the older of the two newest samples (when a full pose was last known)."""
         with self._lock:
@@ -77,6 +84,12 @@ class PoseBuffer:
             p = _interpolate(self._pos_t, self._pos_p, t, self.hold_s, "position",
                              lambda a, b, f: a + f * (b - a))
         return VehiclePose(p, quaternion_to_rotation(q), int(round(t * 1e6)))
+
+
+def _rate(times: list[float], window: float) -> float | None:
+    recent = times[bisect.bisect_left(times, times[-1] - window):] if times else []
+    span = recent[-1] - recent[0] if len(recent) > 1 else 0.0
+    return (len(recent) - 1) / span if span > 0 else None
 
 
 def _insert(times: list[float], values: list, t: float, v, horizon: float) -> None:

@@ -100,6 +100,7 @@ class MCOP(nn.Module):
         return {"logits": torch.stack(logits, 1),
                 "occupancy_logits": enc["occupancy_logits"].unflatten(0, (B, K)),
                 "perception_logits": masks["perception_logits"].unflatten(0, (B, K)),
+                "support": support,
                 "transmitted": torch.stack(sent, 1) if sent else bev.new_zeros((B, 0) + bev.shape[2:]),
                 "transmitted_cells": torch.stack(cells_sent, 1) if cells_sent else request.new_zeros((B, 0) +
                                                                                                     request.shape[2:])}

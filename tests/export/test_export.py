@@ -273,18 +273,27 @@ def test_script_exports_and_prints_the_report(checkpoint, tmp_path):
         "encoder.onnx", "fusion.onnx", "fusion.openvino.onnx", "manifest.json", "mask.onnx"]
 
 
-def test_int8_export_quantizes_convolutions_with_standard_qdq(checkpoint, val_bench, tmp_path):
-    out = tmp_path / "int8"
-    manifest = export(ExportConfig(checkpoint=str(checkpoint), out=str(out), data=val_bench["out"],
-                                   precision="int8", parity_frames=1, calibration_frames=1, eval_frames=1),
+@pytest.mark.parametrize("precision", ["int8", "fp16"])
+def test_reduced_precision_exports_of_the_bundled_model_keep_its_labels(precision, val_bench, tmp_path):
+    """int8 (QDQ convolutions) and fp16 graphs of the trained model: standard operators, loadable on
+    the CPU provider, and ≥ 95 % (int8) / ≥ 99 % (fp16) of the labels of the fp32 graphs, which a
+    constant predictor does not reach."""
+    out = tmp_path / precision
+    manifest = export(ExportConfig(checkpoint=str(BUNDLED / "model.pt"), out=str(out), data=val_bench["out"],
+                                   precision=precision, parity_frames=1, calibration_frames=1, eval_frames=1),
                       log=lambda *_: None)
-    assert manifest["precision"] == "int8"
+    assert manifest["precision"] == precision
     ops = manifest["structure"]["encoder"]["ops"]
-    assert ops.get("QuantizeLinear", 0) > 10 and ops.get("DequantizeLinear", 0) > 10
+    if precision == "int8":
+        assert ops.get("QuantizeLinear", 0) > 10 and ops.get("DequantizeLinear", 0) > 10
+    else:
+        assert "QuantizeLinear" not in ops
     check = manifest["precision_check"]
-    assert check["runs_on_cpu"] and 0.0 <= check["miou_alone"] <= 100.0 and check["label_agreement_with_fp32"] > 0.5
+    assert check["runs_on_cpu"]
+    assert check["label_agreement_with_fp32"] >= (0.95 if precision == "int8" else 0.99), check
+    assert abs(check["miou_alone"] - check["miou_alone_fp32"]) < 3.0, check
     engine = Engine(out)  # loads and matches its manifest
-    assert engine.manifest.precision == "int8"
+    assert engine.manifest.precision == precision
     assert "provider_graphs" not in manifest and not (out / "fusion.openvino.onnx").exists()  # fp32 only
 
 

@@ -47,6 +47,23 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     assert full["cv_bytes"]["mean"] > figures["cv_bytes"]["mean"]  # every cell, not just the requested ones
 
 
+def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tiny_bench, tmp_path):
+    common = ("--data", tiny_bench["out"], "--epochs", "3", "--quiet")
+    r = run("train", "--out", str(tmp_path / "straight"), "--max-steps", "3", *common)
+    assert r.returncode == 0, r.stderr
+    r = run("train", "--out", str(tmp_path / "stopped"), "--max-steps", "2", *common)
+    assert r.returncode == 0, r.stderr
+    at_two = torch.load(tmp_path / "stopped" / "model.pt", weights_only=True)["model"]
+    r = run("train", "--out", str(tmp_path / "stopped"), "--max-steps", "3", "--resume", *common)
+    assert r.returncode == 0 and "trained 3 steps" in r.stdout, r.stderr
+    straight = torch.load(tmp_path / "straight" / "model.pt", weights_only=True)["model"]
+    resumed = torch.load(tmp_path / "stopped" / "model.pt", weights_only=True)["model"]
+    assert straight.keys() == resumed.keys()
+    for k in straight:
+        assert torch.equal(straight[k], resumed[k]), k
+    assert any(not torch.equal(straight[k], at_two[k]) for k in straight)  # the third step did move the weights
+
+
 def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
     out = tmp_path / "full"
     r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",

@@ -26,6 +26,28 @@ def test_interpolates_position_linearly_and_attitude_by_slerp():
     assert buf.latest_time() == 10.1
 
 
+def test_heading_takes_the_short_way_across_plus_minus_180_degrees():
+    buf = PoseBuffer()
+    buf.add_attitude(0.0, G.body_attitude(np.pi - 0.1, 0.0, 0.0))  # heading 174°
+    buf.add_attitude(1.0, G.body_attitude(-np.pi + 0.1, 0.0, 0.0))  # heading −174°: 11.5° further, not 348° back
+    buf.add_position(0.0, np.zeros(3))
+    buf.add_position(1.0, np.zeros(3))
+    for f, want in ((0.25, np.pi - 0.05), (0.5, np.pi), (0.75, -np.pi + 0.05)):
+        yaw = buf.pose_at(f).yaw
+        assert abs(np.angle(np.exp(1j * (yaw - want)))) < 1e-9, (f, yaw, want)
+
+
+def test_rates_come_from_the_sample_timestamps():
+    buf = PoseBuffer()
+    assert buf.rates_hz() == {"attitude": None, "position": None}
+    for i in range(101):  # 25 Hz attitude over 4 s, 5 Hz position
+        buf.add_attitude(i / 25, np.eye(3))
+        if i % 5 == 0:
+            buf.add_position(i / 25, np.zeros(3))
+    rates = buf.rates_hz()
+    assert np.isclose(rates["attitude"], 25.0) and np.isclose(rates["position"], 5.0)
+
+
 def test_a_4_hz_autopilot_keeps_a_pose_until_it_is_stale():
     """Regression: the newest sample was refused 0.2 s after it came, though the pose is stale only
     after `hold_s` (1 s): a 4 Hz autopilot made /readyz answer 503 on a fifth of its polls."""

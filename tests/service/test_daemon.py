@@ -18,10 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mcop_edge.models.data.reader import SynthDataset
 from mcop_edge.runtime import codec
 from mcop_edge.runtime.engine import Engine, EngineOptions
-from mcop_edge.runtime.images import decode_image
 from mcop_edge.runtime.node import Node, NodeConfig
+from mcop_edge.runtime.pipeline import predict_swarm
 from mcop_edge.runtime.pose import Camera, rig_ego_to_pixel
 from mcop_edge.service.config import CameraConfig
 from mcop_edge.service.demo import ORIGIN, daemon_toml, get, post_form, uav_frame
@@ -70,7 +71,7 @@ def swarm(val_bench, tmp_path_factory):
     ports = [free_port(), free_port()]
     urls = [f"http://127.0.0.1:{p}" for p in ports]
     procs = [start_daemon(tmp, k + 1, ports[k], ufs[k].cameras, [urls[1 - k]]) for k in range(2)]
-    yield {"urls": urls, "ufs": ufs, "procs": procs, "tmp": tmp}
+    yield {"urls": urls, "ufs": ufs, "procs": procs, "tmp": tmp, "bench": str(bench)}
     for p in procs:
         stop(p)
 
@@ -93,15 +94,12 @@ def test_two_daemons_fuse_exactly_what_the_graphs_compute_in_process(swarm):
     with np.load(io.BytesIO(body)) as z:
         served, served_mask = z["labels"], z["received_mask"]
 
+    # the expectation comes from the benchmark's own arrays, not from the daemon's pose parsing
+    frame = SynthDataset(swarm["bench"], split="val")[0]  # scene_0008, frame 0
     engine = Engine(MODELS, EngineOptions(intra_op_threads=1))
     nodes = [Node(engine, NodeConfig(uav_id=k + 1)) for k in range(2)]  # the daemons' protocol, in process
-    frames = []
-    for node, u in zip(nodes, ufs):
-        img = decode_image(u.images[0].read_bytes())
-        cam = CameraConfig(**{**u.cameras[0], "K": tuple(map(tuple, u.cameras[0]["K"]))})
-        pose = parse_pose(u.pose_json, ORIGIN, t)
-        e2p = rig_ego_to_pixel(pose, [Camera(cam.intrinsics(), cam.camera().body_from_camera)])
-        frames.append(node.encode(img[None], e2p, pose.world_from_ego(), pose.altitude, t))
+    frames = [node.encode(frame.images[k], frame.ego_to_pixel[k].astype(np.float32), frame.world_from_ego[k],
+                          float(frame.altitude[k]), t) for k, node in enumerate(nodes)]
     ego, peer = nodes
     blob = peer.answer(frames[1], ego.ask(frames[0]))
     absorbed = ego.absorb([blob])
@@ -110,6 +108,22 @@ def test_two_daemons_fuse_exactly_what_the_graphs_compute_in_process(swarm):
     assert np.array_equal(served_mask, absorbed.mask)
     assert np.array_equal(served, expected)
     assert summary["peers"][0]["bytes"] == len(blob) == summary["bytes_received"]
+    swarm_labels = predict_swarm(engine, frame.images[:2], frame.ego_to_pixel[:2].astype(np.float32),
+                                 frame.world_from_ego[:2], frame.altitude[:2])[0]["labels"]
+    assert np.array_equal(served, swarm_labels)
+
+
+def test_the_daemon_poses_and_projects_a_frame_as_the_benchmark_defines_it(swarm):
+    """The pose field (position, roll, pitch, yaw) and the camera table give the benchmark's own
+    world_from_ego and ego_to_pixel: a flipped yaw or a dropped roll in parse_pose fails here."""
+    frame = SynthDataset(swarm["bench"], split="val")[0]
+    for k, u in enumerate(swarm["ufs"]):
+        pose = parse_pose(u.pose_json, ORIGIN, 0)
+        assert np.allclose(pose.world_from_ego(), frame.world_from_ego[k], atol=1e-9)
+        assert abs(u.roll) > 1e-3 and abs(u.pitch) > 1e-3  # the frame exercises roll and pitch
+        cams = [CameraConfig(**{**c, "K": tuple(map(tuple, c["K"]))}) for c in u.cameras]
+        e2p = rig_ego_to_pixel(pose, [Camera(c.intrinsics(), c.camera().body_from_camera) for c in cams])
+        assert np.allclose(e2p, frame.ego_to_pixel[k], rtol=1e-9, atol=1e-6)
 
 
 def test_bad_inputs_get_4xx_json_and_the_daemon_keeps_serving(swarm, tmp_path):
@@ -282,7 +296,7 @@ def test_demo_command_runs_a_swarm_and_cleans_up(val_bench, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads((tmp_path / "demo.json").read_text())
     assert result["uavs"] == 2 and result["bytes_per_transmission"]["count"] == 2
-    assert 0 < result["miou_collaborative_in_mask_swarm"] <= 100
+    assert 0 < result["miou_alone_in_mask_swarm"] < result["miou_collaborative_in_mask_swarm"] <= 100  # peers help
     assert "with peers, inside mask_swarm" in r.stdout and "stopped 4 processes" in r.stdout
     assert (out / "demo.png").stat().st_size > 10_000
     assert get(f"http://127.0.0.1:{port}/healthz")[0] == 0  # the daemons are gone

@@ -57,10 +57,8 @@ def test_pose_follows_the_simulated_orbit_and_link_loss_is_detected(use_origin):
         status = source.status()
         assert status["link"] and status["position_source"] == ("GLOBAL_POSITION_INT" if use_origin
                                                                 else "LOCAL_POSITION_NED")
-        before = dict(status["messages"])
-        time.sleep(1.0)
-        rate = source.status()["messages"]["ATTITUDE"] - before["ATTITUDE"]
-        assert rate > 18, f"asked for 25 Hz with SET_MESSAGE_INTERVAL, got {rate} ATTITUDE/s (default 5 Hz)"
+        rate = source.buffer.rates_hz()["attitude"]  # from the messages' own timestamps, not a local sleep
+        assert 18 < rate < 32, f"asked for 25 Hz with SET_MESSAGE_INTERVAL, got {rate:.1f} ATTITUDE/s (default 5 Hz)"
         traj = Trajectory(kind="orbit", center=(10.0, -5.0), altitude=55.0, radius=30.0, speed=6.0)
         offset = source.boot_offset_s()  # local time − autopilot boot time
         for dt in (0.3, 0.15, 0.05):
