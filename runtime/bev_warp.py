@@ -3,7 +3,8 @@ same with torch `grid_sample`, models/network/bev_warp.py, and a test holds them
 
 BEV maps are [C, Y, X]: row = y index (left), column = x index (forward), cell (iy, ix) centred at
 x = x_min + (ix + 0.5)·dx, y = y_min + (iy + 0.5)·dy of its UAV's ego frame. Features are sampled
-bilinearly between cell centres (zeros outside the peer's grid); masks take the nearest cell.
+bilinearly between cell centres (zeros outside the peer's grid); masks take the nearest cell, floor(x + 0.5)
+in both paths, so a sample exactly half-way between two cells takes the upper one.
 """
 
 from __future__ import annotations

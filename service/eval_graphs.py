@@ -50,19 +50,30 @@ def _load(root: Path, scene: str, frame: int, uavs: int) -> dict:
 
 def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int | None = None,
                     providers: tuple[str, ...] = ("cpu",), openvino_precision: str = "f32",
-                    progress: bool = True) -> dict:
+                    progress: bool = True, value_dtype: str = "fp16", byte_budget: int | None = None,
+                    drop: float = 0.0, seed: int = 0) -> dict:
+    """The link as the daemons run it: blobs of `value_dtype`, at most `byte_budget` bytes each, and
+    each answer lost with probability `drop` (drawn per ego–peer pair from `seed`)."""
     from tqdm import tqdm
+
+    if not 0.0 <= drop <= 1.0:
+        raise ValueError(f"drop must be a share in [0, 1], got {drop}")
+    rng = np.random.default_rng(seed)
 
     engine = Engine(models, EngineOptions(providers=providers, openvino_precision=openvino_precision))
     root = Path(data)
     keys = _frames(root, split, max_frames)
     alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
+    bytes_sent: list[int] = []
     start = time.perf_counter()
     for scene, frame, uavs in tqdm(keys, desc="eval", unit="frame", disable=not progress):
         f = _load(root, scene, frame, uavs)
         args = (engine, f["images"], f["e2p"], f["world_from_ego"], f["altitude"])
         alone = predict_swarm(*args, collaborate=False, outputs=("labels",))
-        together = predict_swarm(*args, collaborate=True, outputs=("labels",))
+        lost = rng.random((uavs, uavs)) < drop
+        together = predict_swarm(*args, collaborate=True, outputs=("labels",), value_dtype=value_dtype,
+                                 byte_budget=byte_budget, lost=lost)
+        bytes_sent += [int(b) for got in together for b in got["blob_bytes"]]
         for k in range(uavs):
             alone_cam.update(alone[k]["labels"], f["semantics"][k], f["mask_camera"][k])
             alone_swarm.update(alone[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
@@ -70,4 +81,8 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
     return {"models": models, "split": split, "frames": len(keys), "providers": engine.providers,
             "openvino_precision": openvino_precision if "OpenVINOExecutionProvider" in engine.providers else None,
             "single_in_mask_camera": alone_cam.summary(), "single_in_mask_swarm": alone_swarm.summary(),
-            "collaborative_in_mask_swarm": collab.summary(), "seconds": round(time.perf_counter() - start, 1)}
+            "collaborative_in_mask_swarm": collab.summary(),
+            "link": {"value_dtype": value_dtype, "byte_budget": byte_budget, "drop": drop, "seed": seed},
+            "blob_bytes": {"mean": float(np.mean(bytes_sent)) if bytes_sent else 0.0,
+                           "max": int(max(bytes_sent, default=0)), "received": len(bytes_sent)},
+            "seconds": round(time.perf_counter() - start, 1)}

@@ -118,6 +118,13 @@ def _add_eval(sub) -> None:
     p.add_argument("--providers", nargs="+", metavar="EP", help="with --models: cpu (default) or openvino")
     p.add_argument("--openvino-precision", choices=OPENVINO_PRECISIONS,
                    help="with --providers openvino: the CPU device's inference precision (default f32)")
+    p.add_argument("--value-dtype", choices=["fp16", "int8"],
+                   help="with --models: the blobs' value type, as the daemons' value_dtype (default fp16)")
+    p.add_argument("--budget", type=positive_int, metavar="BYTES",
+                   help="with --models: every ego asks for at most BYTES per blob, as the daemons' byte_budget")
+    p.add_argument("--drop", type=_share, metavar="SHARE",
+                   help="with --models: the share of peer answers lost, drawn per ego–peer pair (seed --seed)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="with --drop: the losses' seed (default 0)")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval)
@@ -126,8 +133,10 @@ def _add_eval(sub) -> None:
 def cmd_eval(args: argparse.Namespace) -> int:
     if (args.checkpoint is None) == (args.models is None):
         raise CliError("give --checkpoint (PyTorch) or --models (the exported graphs under onnxruntime)")
-    if args.checkpoint and (args.providers or args.openvino_precision):
-        raise CliError("--providers and --openvino-precision apply to --models only")
+    link = [f"--{k.replace('_', '-')}" for k in ("providers", "openvino_precision", "value_dtype", "budget", "drop")
+            if getattr(args, k) is not None]
+    if args.checkpoint and link:
+        raise CliError(f"{', '.join(link)} apply to --models only")
     if args.json:
         check_writable_file(args.json)
     if args.models:
@@ -149,6 +158,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         geo = "n/a" if s["geometric_iou"] is None else f"{100 * s['geometric_iou']:.2f}"
         print(f"{name:28s} mIoU {miou:>6s}  geometric IoU {geo:>6s}")
     if args.models:
+        b = r["blob_bytes"]
+        print(f"blobs received: {b['received']}, mean {b['mean']:.0f} B, largest {b['max']} B")
         if args.json:
             write_text(args.json, json.dumps(r, indent=1) + "\n")
         return 0
@@ -172,7 +183,9 @@ def _eval_graphs(args: argparse.Namespace) -> dict:
     share_thread_pool(0)  # the three graphs on one pool (docs/RESULTS.md, "Thread pools")
     try:
         return evaluate_graphs(args.models, args.data, args.split, args.max_frames, tuple(args.providers or ("cpu",)),
-                               args.openvino_precision or "f32", progress=not args.quiet)
+                               args.openvino_precision or "f32", progress=not args.quiet,
+                               value_dtype=args.value_dtype or "fp16", byte_budget=args.budget, drop=args.drop or 0.0,
+                               seed=args.seed)
     except (ModelError, ProviderError, InputError, ValueError) as e:
         raise CliError(str(e)) from None
 
