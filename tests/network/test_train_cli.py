@@ -48,7 +48,8 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
 
 
 def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tiny_bench, tmp_path):
-    common = ("--data", tiny_bench["out"], "--epochs", "3", "--quiet")
+    # ξ 0.65: an untrained model's peers transmit, so the wire's random draws (restored on resume) matter
+    common = ("--data", tiny_bench["out"], "--epochs", "3", "--threshold", "0.65", "--quiet")
     r = run("train", "--out", str(tmp_path / "straight"), "--max-steps", "3", *common)
     assert r.returncode == 0, r.stderr
     r = run("train", "--out", str(tmp_path / "stopped"), "--max-steps", "2", *common)
