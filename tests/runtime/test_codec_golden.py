@@ -142,14 +142,10 @@ BLOB_RULES = {
     "11 duplicate indices": (patched(INDICES, 32, "<2I", 6, 6), "strictly increasing"),
     "11 decreasing indices": (patched(INDICES, 32, "<2I", 6, 1), "strictly increasing"),
     "11 index past the grid": (patched(INDICES, 32, "<2I", 1, 8), "inside the grid"),
+    # a 2 × 3 grid: 6 cells in one bitmap byte; bit 7 set (past the grid) with the population right
+    "11 bitmap bits past the grid": (crc(blob_header(Y=2, X=3, C=1, n=2) + bytes([0b1000_0001])
+                                         + struct.pack("<2e", 1, 2)), "beyond the grid"),
 }
-
-
-@pytest.mark.parametrize("rule", BLOB_RULES)
-def test_each_blob_decoding_rule(rule):
-    data, message = BLOB_RULES[rule]
-    with pytest.raises(CodecError, match=message):
-        codec.decode_blob(data)
 
 
 def test_blob_bounds_given_by_the_caller():
@@ -158,13 +154,6 @@ def test_blob_bounds_given_by_the_caller():
     with pytest.raises(CodecError, match="this model's is 2×4×2"):  # rule 6
         codec.decode_blob(GOLDEN, expect=(2, 4, 2))
     codec.decode_blob(GOLDEN, max_cells=8, expect=(2, 2, 4))  # (C, Y, X): the blob's own grid
-
-
-def test_bitmap_bits_past_the_grid_are_refused():
-    # a 2 × 3 grid: 6 cells in one bitmap byte; bit 7 set (past the grid) with the population right
-    data = crc(blob_header(Y=2, X=3, C=1, n=2) + bytes([0b1000_0001]) + struct.pack("<2e", 1, 2))
-    with pytest.raises(CodecError, match="beyond the grid"):
-        codec.decode_blob(data)
 
 
 REQUEST = golden_request()
@@ -179,18 +168,17 @@ REQUEST_RULES = {
     "length": (crc(REQUEST[:-4] + b"\x00"), "its header describes"),
     "CRC": (REQUEST[:-4] + b"\x00\x00\x00\x00", "CRC32 mismatch"),
     "NaN pose": (patched(REQUEST, 40, "<d", float("nan")), "NaN or infinity"),
+    "bits past the grid": (crc(b"MREQ" + struct.pack("<BBH", 1, 0, 9) + struct.pack("<Q", 1)
+                               + struct.pack("<4d", 0, 0, 50, 0) + FINGERPRINT + struct.pack("<HHI", 2, 3, 0)
+                               + bytes([0b0100_0001])), "beyond the grid"),  # 6 cells; bit 6 set
 }
+# every decoding rule, each a malformed message and the error it must give
+RULES = {**{f"blob {k}": (codec.decode_blob, *v) for k, v in BLOB_RULES.items()},
+         **{f"request {k}": (codec.decode_request, *v) for k, v in REQUEST_RULES.items()}}
 
 
-@pytest.mark.parametrize("rule", REQUEST_RULES)
-def test_each_request_decoding_rule(rule):
-    data, message = REQUEST_RULES[rule]
+@pytest.mark.parametrize("rule", RULES)
+def test_each_decoding_rule(rule):
+    decode, data, message = RULES[rule]
     with pytest.raises(CodecError, match=message):
-        codec.decode_request(data)
-
-
-def test_request_bitmap_bits_past_the_grid_are_refused():
-    body = (b"MREQ" + struct.pack("<BBH", 1, 0, 9) + struct.pack("<Q", 1) + struct.pack("<4d", 0, 0, 50, 0)
-            + FINGERPRINT + struct.pack("<HHI", 2, 3, 0) + bytes([0b0100_0001]))  # 6 cells; bit 6 set
-    with pytest.raises(CodecError, match="beyond the grid"):
-        codec.decode_request(crc(body))
+        decode(data)
