@@ -49,7 +49,6 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     max_steps: int | None = None  # stop early (smoke runs, or a run to --resume); the schedule spans the epochs
-
     loader_workers: int = 1
     resume: bool = False
 
