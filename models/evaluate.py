@@ -64,8 +64,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                                 out["support"][0, k].numpy(), received)
             C = out["transmitted"].shape[2] if out["transmitted"].numel() else model.aar.out_channels
             grid_cells = int(np.prod(model.bev_geometry.shape))
-            for cells in out["transmitted_cells"][0]:  # one per (ego, peer) pair
-                sizes.append(blob_bytes(int(cells.sum()), C, grid_cells))
+            for pair in cells:  # one per (ego, peer) pair
+                sizes.append(blob_bytes(int(pair.sum()), C, grid_cells))
                 full_sizes.append(blob_bytes(grid_cells, C, grid_cells))
     sizes_arr = np.array(sizes or [0])
     return {
