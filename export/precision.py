@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from mcop_edge.models.data.reader import SynthDataset
+from mcop_edge.models.data.source import ModelInput, open_dataset
 from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.miou import OccupancyMetrics
 from mcop_edge.runtime.pipeline import encode_swarm, exchange, predict_swarm
@@ -35,7 +35,7 @@ def convert(folder: Path, cfg, meta: dict, io: dict, log=print) -> dict:
     for name, path in fp32.items():
         (folder / f"{name}.onnx").replace(path)
     if cfg.precision == "int8":
-        train = SynthDataset(cfg.data, split="train")
+        train = open_dataset(cfg.data, split="train", fit=_model_input(reference))
         feeds = _calibration_feeds(reference, train, cfg.calibration_frames)
         for name, path in fp32.items():
             _quantize_int8(path, folder / f"{name}.onnx", feeds[name])
@@ -54,7 +54,7 @@ def convert(folder: Path, cfg, meta: dict, io: dict, log=print) -> dict:
         reduced = Engine(folder, EngineOptions(warmup=False, check_sha256=False))
     except ValueError as e:
         return {"runs_on_cpu": False, "detail": str(e)}
-    val = SynthDataset(cfg.data, split="val")  # export() refuses a reduced precision without data
+    val = open_dataset(cfg.data, split="val", fit=_model_input(reference))  # export() refuses a reduced precision without data
     return {"runs_on_cpu": True, **_accuracy(reference, reduced, val, cfg.eval_frames)}
 
 
@@ -77,7 +77,7 @@ def _toposorted(model: onnx.ModelProto) -> onnx.ModelProto:
     return model
 
 
-def _calibration_feeds(engine: Engine, ds: SynthDataset, frames: int) -> dict[str, list[dict]]:
+def _calibration_feeds(engine: Engine, ds, frames: int) -> dict[str, list[dict]]:
     """Inputs of the encoder and the fusion graph over the first `frames` train swarm frames (the
     fusion sees what the fp32 swarm would send it)."""
     enc, fus = [], []
@@ -113,7 +113,7 @@ def _quantize_int8(src: Path, dst: Path, feeds: list[dict]) -> None:
         root.setLevel(level)
 
 
-def _accuracy(reference: Engine, reduced: Engine, val: SynthDataset, frames: int) -> dict:
+def _accuracy(reference: Engine, reduced: Engine, val, frames: int) -> dict:
     scores = {key: OccupancyMetrics() for key in ("alone_fp32", "alone", "collab_fp32", "collab")}
     same, total = 0, 0
     for scene, frame in val.keys[:frames]:
@@ -130,3 +130,9 @@ def _accuracy(reference: Engine, reduced: Engine, val: SynthDataset, frames: int
                 total += ref[k]["labels"].size
     out = {f"miou_{k}": 100.0 * s.summary()["miou"] for k, s in scores.items()}
     return {"frames": min(frames, len(val.keys)), **out, "label_agreement_with_fp32": same / max(total, 1)}
+
+
+def _model_input(engine: Engine) -> ModelInput:
+    """The image size and grid the exported graphs take, from their manifest."""
+    m = engine.manifest
+    return ModelInput(tuple(m.image_size), m.grid)

@@ -34,7 +34,8 @@ from mcop_edge.export.graphs import GRAPH_MODULES, graph_io
 from mcop_edge.export.options import DESCRIPTION, add_arguments
 from mcop_edge.export.runtime_forms import runtime_form
 from mcop_edge.models.checkpoint import CheckpointError, config_to_dict, load_model
-from mcop_edge.models.data.reader import DatasetError, SynthDataset
+from mcop_edge.models.data.reader import DatasetError
+from mcop_edge.models.data.source import ModelInput, open_dataset
 from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.runtime.classes import CLASS_COLORS_RGB, CLASS_NAMES
 from mcop_edge.runtime.engine import Engine, EngineOptions
@@ -86,7 +87,7 @@ def export(cfg: ExportConfig, log=print) -> dict:
                          "(mIoU alone and with peers)")
     start = time.perf_counter()
     model, state = load_model(cfg.checkpoint)
-    val = _dataset(cfg.data, "val") if cfg.data else None
+    val = _dataset(cfg.data, "val", ModelInput.of(model.cfg)) if cfg.data else None
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
@@ -155,9 +156,10 @@ def export(cfg: ExportConfig, log=print) -> dict:
     return manifest
 
 
-def _dataset(root: str, split: str) -> SynthDataset:
+def _dataset(root: str, split: str, fit: ModelInput):
+    """The split's frames fitted to the model (any source open_dataset reads); ValueError when it has none."""
     try:
-        ds = SynthDataset(root, split=split)
+        ds = open_dataset(root, split=split, fit=fit)
     except DatasetError as e:
         raise ValueError(str(e)) from None
     if not ds.keys:
@@ -183,7 +185,7 @@ def _simplify(path: Path) -> None:
     onnx.save(onnxslim.slim(onnx.load(str(path))), str(path))
 
 
-def _metadata(model: MCOP, cfg: ExportConfig, val: SynthDataset | None) -> dict:
+def _metadata(model: MCOP, cfg: ExportConfig, val) -> dict:
     c = model.cfg
     q = c.query_grid
     names = list(val.index.get("cameras", [])) if val is not None else []
@@ -242,7 +244,7 @@ def _graph_entry(meta: dict, io: dict, path: Path, name: str, precision: str) ->
             "inputs": [t.to_dict() for t in inputs], "outputs": [t.to_dict() for t in outputs]}
 
 
-def _parity(model: MCOP, engine: Engine, val: SynthDataset | None, cfg: ExportConfig) -> dict:
+def _parity(model: MCOP, engine: Engine, val, cfg: ExportConfig) -> dict:
     rng = np.random.default_rng(cfg.seed)
     W, H = model.cfg.image_size
     N = model.cfg.num_cameras

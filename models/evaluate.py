@@ -14,7 +14,7 @@ from mcop_edge.runtime.miou import OccupancyMetrics
 
 from .checkpoint import load_model
 from .coverage import PillarCoverage, pillar_classes
-from .data.reader import SynthDataset
+from .data.source import ModelInput, open_dataset
 from .network.mcop import MCOP, labels_xyz
 
 
@@ -33,7 +33,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     model, state = load_model(cfg.checkpoint)
     if cfg.threshold is not None or cfg.select is not None:
         model = with_dmpg(model, cfg.threshold, cfg.select)
-    ds = SynthDataset(cfg.data, split=cfg.split)
+    ds = open_dataset(cfg.data, split=cfg.split, fit=ModelInput.of(model.cfg))
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")

@@ -20,7 +20,7 @@ from mcop_edge.runtime import geometry as G
 
 from .checkpoint import config_from_dict, read_checkpoint, save_checkpoint
 from .data.augment import AugmentConfig, augment_camera
-from .data.reader import SynthDataset
+from .data.source import ModelInput, open_dataset
 from .network.config import network_config
 from .network.dmpg import DMPGConfig
 from .network.losses import LossConfig, class_weights, mcop_loss
@@ -59,7 +59,7 @@ class TrainConfig:
 DEFAULT_LR = {"tiny": 1e-3, "paper": 2e-4}
 
 
-def supervised_counts(ds: SynthDataset, collab: bool, frames: int = 100) -> list[int]:
+def supervised_counts(ds, collab: bool, frames: int = 100) -> list[int]:
     """Voxels per class inside the supervision mask over up to `frames` frames spread over `ds`."""
     counts = np.zeros(7, np.int64)
     for i in np.linspace(0, len(ds) - 1, min(frames, len(ds))).astype(int):
@@ -71,10 +71,11 @@ def supervised_counts(ds: SynthDataset, collab: bool, frames: int = 100) -> list
 
 
 class SwarmTorchDataset(Dataset):
-    """SynthDataset frames as tensors, augmented per camera with the calibration kept consistent."""
+    """Frames of any dataset source, fitted to the model, as tensors; augmented per camera with the
+    calibration kept consistent."""
 
-    def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int) -> None:
-        self.ds = SynthDataset(root, split=split)
+    def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int, fit: ModelInput) -> None:
+        self.ds = open_dataset(root, split=split, fit=fit)
         if len(self.ds) == 0:
             raise ValueError(f"{root} has no {split} frames")
         self.augment, self.seed, self.epoch = augment, seed, 0
@@ -155,13 +156,14 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed)
+    model = build_model(cfg).to(device)
+    data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed,
+                             ModelInput.of(model.cfg))
     sampler = DistributedSampler(data, seed=cfg.seed) if distributed else None
     generator = torch.Generator().manual_seed(cfg.seed)
     loader = DataLoader(data, batch_size=cfg.batch_frames, shuffle=sampler is None, sampler=sampler,
                         num_workers=cfg.loader_workers, generator=generator, drop_last=True,
                         persistent_workers=False)
-    model = build_model(cfg).to(device)
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     lr = cfg.lr if cfg.lr is not None else DEFAULT_LR[cfg.preset]
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=cfg.weight_decay)

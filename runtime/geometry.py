@@ -99,3 +99,34 @@ def pixel_rays(K: np.ndarray, width: int, height: int, supersample: int = 1) -> 
     pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
     d = pix @ np.linalg.inv(K).T
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def rotation_from_quaternion(q) -> np.ndarray:
+    """Rotation [3, 3] of a quaternion (w, x, y, z), the order of nuScenes' tables and COLMAP's
+    `qvec`; normalised first. ValueError for a zero or non-finite quaternion."""
+    w, x, y, z = np.asarray(q, dtype=np.float64)
+    n = np.sqrt(w * w + x * x + y * y + z * z)
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"not a rotation quaternion: {list(q)}")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def attitude_of(world_from_body: np.ndarray) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) radians of a world-from-body rotation [3, 3] (or the rotation of a 4×4):
+    the inverse of `body_attitude`, pitch in [-pi/2, pi/2]."""
+    R = np.asarray(world_from_body, dtype=np.float64)[:3, :3]
+    pitch = float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0)))
+    return float(np.arctan2(R[1, 0], R[0, 0])), pitch, float(np.arctan2(R[2, 1], R[2, 2]))
+
+
+def camera_heading(world_from_cam: np.ndarray) -> float:
+    """Yaw (from east, counter-clockwise) a camera faces: its optical axis projected on the ground,
+    or, for a camera looking nearly straight down, the image's up direction (-y) projected."""
+    R = np.asarray(world_from_cam, dtype=np.float64)[:3, :3]
+    forward = R[:, 2]
+    if np.hypot(forward[0], forward[1]) < 0.1:
+        forward = -R[:, 1]
+    return float(np.arctan2(forward[1], forward[0]))

@@ -1,5 +1,6 @@
-"""`mcop-edge synth` and `mcop-edge view`: the synthetic benchmark and a look at it (docs/DATASET.md).
-Both need the synth extra (numba), imported inside the handlers."""
+"""`mcop-edge synth`, `mcop-edge annotate` and `mcop-edge view`: the synthetic benchmark, labels for
+real data, and a look at any dataset source (docs/DATASET.md). The handlers import the training
+side (numba for synth and annotate) inside."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from .cli_util import CliError, check_writable_file, need_extra, non_negative_in
 
 def add_parsers(sub) -> None:
     _add_synth(sub)
+    _add_annotate(sub)
     _add_view(sub)
 
 
@@ -64,13 +66,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _preview(root: Path, scene: str | None, frame: int, out: Path) -> Path:
-    from mcop_edge.models.data.reader import DatasetError, SynthDataset
+    from mcop_edge.models.data.reader import DatasetError
+    from mcop_edge.models.data.source import open_dataset
     from mcop_edge.models.data.synth.preview import write_preview
 
     try:
-        ds = SynthDataset(root)
-        scene = scene or ds.index["scenes"][0]["name"]
-        frames = {s["name"]: s["frames"] for s in ds.index["scenes"]}
+        ds = open_dataset(root)
+        frames = ds.scene_frames()
+        scene = scene or next(iter(frames))
         if scene not in frames:
             raise CliError(f"no scene {scene!r} in {root}; it has {', '.join(list(frames)[:5])}"
                            + (" …" if len(frames) > 5 else ""))
@@ -83,10 +86,11 @@ def _preview(root: Path, scene: str | None, frame: int, out: Path) -> Path:
 
 
 def _add_view(sub) -> None:
-    p = sub.add_parser("view", help="render a contact sheet PNG of one benchmark frame",
+    p = sub.add_parser("view", help="render a contact sheet PNG of one frame of any dataset",
                        description="Write a PNG with each UAV's images beside top-down maps of its labels, "
-                                   "mask_camera and mask_swarm.")
-    p.add_argument("data", help="benchmark folder written by `mcop-edge synth`")
+                                   "mask_camera and mask_swarm. Reads every source: the synthetic benchmark, "
+                                   "nuScenes-format swarms and COLMAP models (docs/DATASET.md).")
+    p.add_argument("data", help="dataset folder (or its mcop-dataset.json)")
     p.add_argument("--scene", help="scene name (default: the first)")
     p.add_argument("--frame", type=non_negative_int, default=0, help="frame index (default: 0)")
     p.add_argument("--out", help="PNG to write (default: DATA/preview.png)")
@@ -99,19 +103,21 @@ def _add_view(sub) -> None:
 def cmd_view(args: argparse.Namespace) -> int:
     if args.stats:
         return _stats(Path(args.data), args.json)
-    out = Path(args.out) if args.out else Path(args.data) / "preview.png"
+    data = Path(args.data)
+    out = Path(args.out) if args.out else (data.parent if data.is_file() else data) / "preview.png"
     print(_preview(Path(args.data), args.scene, args.frame, out))
     return 0
 
 
 def _stats(root: Path, json_path: str | None) -> int:
-    from mcop_edge.models.data.reader import DatasetError, SynthDataset
+    from mcop_edge.models.data.reader import DatasetError
+    from mcop_edge.models.data.source import open_dataset
     from mcop_edge.models.data.stats import dataset_stats
 
     if json_path:
         check_writable_file(json_path)
     try:
-        stats = dataset_stats(SynthDataset(root))
+        stats = dataset_stats(open_dataset(root))
     except DatasetError as e:
         raise CliError(str(e)) from None
     for split, s in stats.items():
@@ -120,4 +126,84 @@ def _stats(root: Path, json_path: str | None) -> int:
               f"mask_swarm {s['mask_swarm_mean']:.1%}; classes: {shares}")
     if json_path:
         write_text(json_path, json.dumps(stats, indent=1) + "\n")
+    return 0
+
+
+def _add_annotate(sub) -> None:
+    p = sub.add_parser("annotate", help="occupancy labels for a dataset from a labelled point cloud or mesh",
+                       description="Voxelise a labelled cloud or mesh (PLY or NPZ, in the dataset's world frame) into "
+                                   "every UAV's ego grid, ray-cast mask_camera and mask_swarm from the dataset's "
+                                   "cameras, and write Occ3D-style labels.npz files. Resumes after the last finished "
+                                   "scene (docs/DATASET.md).")
+    p.add_argument("data", help="dataset folder (or its mcop-dataset.json) whose cameras and poses are labelled")
+    p.add_argument("--cloud", required=True, help="labelled point cloud or triangle mesh: .ply or .npz")
+    p.add_argument("--preset", default="air-co-pred", choices=["air-co-pred", "uav3d", "gauuscene", "tiny"],
+                   help="label grid: air-co-pred 250×250×64 of 0.4 m, uav3d 280×280×64 of 0.4 m, gauuscene "
+                        "250×250×40 of 2 m, tiny 64×64×16 of 1.5625×1.5625×1.6 m (default: air-co-pred)")
+    p.add_argument("--grid", metavar="X,Y,Z", help="label grid cells instead of the preset's (with --voxel)")
+    p.add_argument("--voxel", metavar="S[,SY,SZ]", help="label voxel size in metres instead of the preset's")
+    p.add_argument("--world-res", type=float, metavar="M",
+                   help="world voxel edge the cloud is binned into (default: the smallest label voxel / 2); "
+                        "no finer than the cloud's point spacing")
+    p.add_argument("--out", help="label folder (default: the dataset's own, DATA/gts)")
+    p.add_argument("--label-map", metavar="JSON", help="the cloud's class ids to ours: {\"id\": \"building\", …} "
+                                                        "(default: the cloud uses our ids 0..6)")
+    p.add_argument("--label-field", help="PLY property holding the label (default: label, class, semantic, …)")
+    p.add_argument("--scenes", metavar="A,B", help="only these scenes (default: all)")
+    p.add_argument("--no-fill", action="store_true", help="do not fill the interiors a surface cloud leaves hollow")
+    p.add_argument("--max-image-width", type=positive_int, default=1600,
+                   help="cast depth at most this many pixels wide, intrinsics scaled (default: 1600)")
+    p.add_argument("--chunk", type=positive_int, default=2_000_000, help="points read at a time (default: 2000000)")
+    p.add_argument("--overwrite", action="store_true", help="redo scenes annotated with other settings")
+    p.add_argument("--json", metavar="FILE", help="write the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_annotate)
+
+
+def _numbers(text: str | None, n: int, kind, what: str) -> tuple | None:
+    if text is None:
+        return None
+    try:
+        values = tuple(kind(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) == 1 and n == 3 and kind is float:
+        values = values * 3
+    if len(values) != n or not all(v > 0 for v in values):
+        raise CliError(f"{what} must be {n} positive numbers separated by commas, got {text!r}")
+    return values
+
+
+def cmd_annotate(args: argparse.Namespace) -> int:
+    ann = need_extra("mcop_edge.models.data.annotate.annotate", "synth")
+    from mcop_edge.models.data.annotate.cloud import CloudError
+    from mcop_edge.models.data.reader import DatasetError
+    from mcop_edge.runtime.grid import EgoGrid
+
+    grid = ann.GRID_PRESETS[args.preset]
+    shape, voxel = _numbers(args.grid, 3, int, "--grid"), _numbers(args.voxel, 3, float, "--voxel")
+    grid = EgoGrid(shape or grid.shape, voxel or grid.voxel_size)
+    if args.world_res is not None and not args.world_res > 0:
+        raise CliError(f"--world-res must be positive, got {args.world_res}")
+    if args.json:
+        check_writable_file(args.json)
+    cfg = ann.AnnotateConfig(data=args.data, cloud=args.cloud, out=args.out, grid=grid, world_res=args.world_res,
+                             label_map=args.label_map, label_field=args.label_field,
+                             scenes=tuple(s for s in (args.scenes or "").split(",") if s), fill=not args.no_fill,
+                             max_image_width=args.max_image_width, chunk=args.chunk, overwrite=args.overwrite)
+    try:
+        summary = ann.annotate(cfg, progress=not args.quiet)
+    except (DatasetError, CloudError, ann.AnnotateError) as e:
+        raise CliError(str(e)) from None
+    done, skipped = summary["scenes_done"], summary["scenes_skipped"]
+    line = f"labelled {summary['uav_frames']} UAV-frames of {len(done)} scene{'s' if len(done) != 1 else ''} " \
+           f"into {summary['out']}"
+    if done:
+        line += (f" ({summary['points']:,} points → {summary['world_voxels']:,} world voxels of {summary['world_res']} m "
+                 f"in {summary['voxelize_seconds']} s; labels in {summary['label_seconds']} s)")
+    if skipped:
+        line += f"; {len(skipped)} scene{'s' if len(skipped) != 1 else ''} already done with these settings"
+    print(line)
+    if args.json:
+        write_text(args.json, json.dumps(summary, indent=1) + "\n")
     return 0
