@@ -54,7 +54,8 @@ def convert(folder: Path, cfg, meta: dict, io: dict, log=print) -> dict:
         reduced = Engine(folder, EngineOptions(warmup=False, check_sha256=False))
     except ValueError as e:
         return {"runs_on_cpu": False, "detail": str(e)}
-    val = open_dataset(cfg.data, split="val", fit=_model_input(reference))  # export() refuses a reduced precision without data
+    # export() refuses a reduced precision without data
+    val = open_dataset(cfg.data, split="val", fit=_model_input(reference))
     return {"runs_on_cpu": True, **_accuracy(reference, reduced, val, cfg.eval_frames)}
 
 

@@ -199,8 +199,9 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     line = f"labelled {summary['uav_frames']} UAV-frames of {len(done)} scene{'s' if len(done) != 1 else ''} " \
            f"into {summary['out']}"
     if done:
-        line += (f" ({summary['points']:,} points → {summary['world_voxels']:,} world voxels of {summary['world_res']} m "
-                 f"in {summary['voxelize_seconds']} s; labels in {summary['label_seconds']} s)")
+        line += (f" ({summary['points']:,} points → {summary['world_voxels']:,} world voxels of "
+                 f"{summary['world_res']} m in {summary['voxelize_seconds']} s; labels in "
+                 f"{summary['label_seconds']} s)")
     if skipped:
         line += f"; {len(skipped)} scene{'s' if len(skipped) != 1 else ''} already done with these settings"
     print(line)
