@@ -44,8 +44,8 @@ def detect_source(path: str | Path) -> str:
         return "nuscenes"
     if (root / "sparse").is_dir() or (root / "cameras.txt").is_file() or (root / "cameras.bin").is_file():
         return "colmap"
-    raise DatasetError(f"{root} is no dataset mcop-edge reads: expected index.json (`mcop-edge synth`), a "
-                       "nuScenes-format folder (v1.0-*/scene.json …), a COLMAP model, or an mcop-dataset.json "
+    raise DatasetError(f"{root} holds no dataset mcop-edge reads: no index.json (make a benchmark with `mcop-edge "
+                       "synth`), no v1.0-* nuScenes tables, no COLMAP model and no mcop-dataset.json "
                        "(docs/DATASET.md)")
 
 

@@ -1,5 +1,5 @@
 """Writers of the real formats for tests, from the formats' published layouts (not from our readers):
-PLY clouds and meshes, a synthetic scene's geometry as a labelled surface cloud."""
+PLY clouds and meshes, nuScenes tables with Occ3D labels, COLMAP models."""
 
 from __future__ import annotations
 
@@ -9,9 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mcop_edge.models.data.synth import materials as M
-from mcop_edge.models.data.synth.generate import scene_town
-from mcop_edge.models.data.synth.presets import get_preset
+from mcop_edge.models.data.synth.surface import surface_cloud as synth_surface_cloud  # noqa: F401 (re-exported)
 
 
 def write_ply(path: Path, xyz: np.ndarray, labels: np.ndarray, fmt: str = "binary_little_endian",
@@ -41,33 +39,6 @@ def write_ply(path: Path, xyz: np.ndarray, labels: np.ndarray, fmt: str = "binar
             f["n"], f["v"], f["label"] = 3, faces, face_labels
             fh.write(f.tobytes())
     return path
-
-
-def synth_surface_cloud(bench: Path, scene: str, frame: int, per_voxel: int = 2, seed: int = 0):
-    """Points (world, float64 [P, 3]) and our class ids [P] on the surface of a generated scene at one
-    frame: `per_voxel` random points inside every solid scene voxel that touches air — what a dense
-    LiDAR scan or a sampled mesh of that scene gives. Interiors carry no points."""
-    index = json.loads((bench / "index.json").read_text())
-    info = json.loads((bench / "scenes" / scene / "scene.json").read_text())
-    preset = get_preset(index["preset"])
-    town = scene_town(info["seed"], index["preset"])
-    vol = town.volume_at(frame * preset.frame_dt)
-    solid = vol.mat != 0
-    air = ~solid
-    exposed = np.zeros_like(solid)
-    for axis in range(3):
-        for shift in (1, -1):
-            nb = np.roll(air, shift, axis=axis)
-            edge = [slice(None)] * 3
-            edge[axis] = 0 if shift == 1 else -1
-            nb[tuple(edge)] = axis != 2 or shift == 1  # beyond the sides and the top is air, below is ground
-            exposed |= nb
-    surface = np.argwhere(solid & exposed)
-    rng = np.random.default_rng(seed)
-    idx = np.repeat(surface, per_voxel, axis=0)
-    xyz = vol.lower + (idx + rng.uniform(0.05, 0.95, idx.shape)) * vol.res
-    labels = M.MATERIAL_CLASS[vol.mat[tuple(idx.T)]]
-    return xyz, labels
 
 
 # --- nuScenes format ---------------------------------------------------------------------------
