@@ -151,9 +151,12 @@ def _add_annotate(sub) -> None:
     p.add_argument("--label-field", help="PLY property holding the label (default: label, class, semantic, …)")
     p.add_argument("--scenes", metavar="A,B", help="only these scenes (default: all)")
     p.add_argument("--no-fill", action="store_true", help="do not fill the interiors a surface cloud leaves hollow")
+    p.add_argument("--close-holes", type=non_negative_int, default=1, metavar="N",
+                   help="the fill's flood keeps N world voxels off surfaces, so holes up to 2N voxels wide in a "
+                        "sampled surface stay shut (and gaps that narrow between solids are filled; default: 1)")
     p.add_argument("--max-image-width", type=positive_int, default=1600,
                    help="cast depth at most this many pixels wide, intrinsics scaled (default: 1600)")
-    p.add_argument("--chunk", type=positive_int, default=2_000_000, help="points read at a time (default: 2000000)")
+    p.add_argument("--chunk", type=positive_int, default=1_000_000, help="points read at a time (default: 1000000)")
     p.add_argument("--overwrite", action="store_true", help="redo scenes annotated with other settings")
     p.add_argument("--json", metavar="FILE", help="write the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -190,6 +193,7 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     cfg = ann.AnnotateConfig(data=args.data, cloud=args.cloud, out=args.out, grid=grid, world_res=args.world_res,
                              label_map=args.label_map, label_field=args.label_field,
                              scenes=tuple(s for s in (args.scenes or "").split(",") if s), fill=not args.no_fill,
+                             close_holes=args.close_holes,
                              max_image_width=args.max_image_width, chunk=args.chunk, overwrite=args.overwrite)
     try:
         summary = ann.annotate(cfg, progress=not args.quiet)

@@ -1,6 +1,8 @@
 """`mcop-edge eval --models DIR`: the exported graphs on a benchmark split under onnxruntime (no
 torch): single-UAV and collaborative mIoU through the same in-process chain the export verifies
-(`runtime.pipeline.predict_swarm`). It reads the benchmark's files directly, as the demo does."""
+(`runtime.pipeline.predict_swarm`). It reads the synthetic benchmark's files directly, as the demo
+does; any other source (nuScenes format, COLMAP) through the training side's readers, imported here
+only when needed and fitted to the graphs' image size and grid (docs/DATASET.md)."""
 
 from __future__ import annotations
 
@@ -48,6 +50,32 @@ def _load(root: Path, scene: str, frame: int, uavs: int) -> dict:
     return {k: np.stack(v) for k, v in out.items()}
 
 
+def _real_frames(root: Path, split: str, max_frames: int | None, engine: Engine):
+    """(keys, load) of a real dataset, its frames fitted to the graphs; InputError for a bad dataset."""
+    from mcop_edge.models.data.reader import DatasetError
+    from mcop_edge.models.data.source import ModelInput, open_dataset
+
+    m = engine.manifest
+    try:
+        ds = open_dataset(root, split=split, fit=ModelInput(tuple(m.image_size), m.grid))
+    except DatasetError as e:
+        raise InputError(str(e)) from None
+    if not ds.keys:
+        raise InputError(f"{root} has no {split} frames")
+    keys = [(scene, frame, len(ds.uav_names)) for scene, frame in ds.keys]
+
+    def load(_root: Path, scene: str, frame: int, _uavs: int) -> dict:
+        try:
+            f = ds.load(scene, frame)
+        except DatasetError as e:
+            raise InputError(str(e)) from None
+        return {"images": f.images, "e2p": f.ego_to_pixel.astype(np.float32), "world_from_ego": f.world_from_ego,
+                "altitude": f.altitude, "semantics": f.semantics, "mask_camera": f.mask_camera,
+                "mask_swarm": f.mask_swarm}
+
+    return (keys[:max_frames] if max_frames else keys), load
+
+
 def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int | None = None,
                     providers: tuple[str, ...] = ("cpu",), openvino_precision: str = "f32",
                     progress: bool = True, value_dtype: str = "fp16", byte_budget: int | None = None,
@@ -62,12 +90,16 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
 
     engine = Engine(models, EngineOptions(providers=providers, openvino_precision=openvino_precision))
     root = Path(data)
-    keys = _frames(root, split, max_frames)
+    if (root / "index.json").is_file():
+        keys = _frames(root, split, max_frames)
+        load = _load
+    else:
+        keys, load = _real_frames(root, split, max_frames, engine)
     alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
     bytes_sent: list[int] = []
     start = time.perf_counter()
     for scene, frame, uavs in tqdm(keys, desc="eval", unit="frame", disable=not progress):
-        f = _load(root, scene, frame, uavs)
+        f = load(root, scene, frame, uavs)
         args = (engine, f["images"], f["e2p"], f["world_from_ego"], f["altitude"])
         alone = predict_swarm(*args, collaborate=False, outputs=("labels",))
         lost = rng.random((uavs, uavs)) < drop

@@ -125,6 +125,7 @@ class FittedDataset:
     def __init__(self, ds, fit: ModelInput) -> None:
         self.ds, self.fitting = ds, fit
         self.root, self.split, self.camera_names, self.keys = ds.root, ds.split, ds.camera_names, ds.keys
+        self.uav_names = getattr(ds, "uav_names", None)  # the real readers' UAV folder names
         self.grid, self.image_size = fit.grid, fit.image_size
 
     def __len__(self) -> int:

@@ -122,6 +122,16 @@ def test_a_closed_mesh_is_sampled_and_its_inside_filled(tmp_path):
     assert (mat[12:19, 12:17, 1:11] == BUILDING + 1).all()  # walls, roof and the filled inside
     assert (mat[0:10, 0:10, 2:] == 0).all() and (mat[0:10, 0:10, 0] == GROUND + 1).all()  # open ground stays open
 
+    # a sparse scan leaves a one-voxel hole in a wall: the flood kept a voxel off the surfaces stays out
+    holed = WorldVoxels(1.0)
+    for xyz, labels in C.chunks(path, chunk=50_000, spacing=0.5):
+        hole = (xyz[:, 0] < 2.2) & (xyz[:, 1] >= 3.0) & (xyz[:, 1] < 4.0) & (xyz[:, 2] >= 4.0) & (xyz[:, 2] < 5.0)
+        holed.add(xyz[~hole], labels[~hole])
+    for close, filled in ((1, 5 * 3 * 9), (0, 0)):  # the inside is filled (the hole stays a notch), or the flood gets in
+        mat = holed.dense(np.array([-10.0, -10.0, -1.0]), (30, 30, 14))
+        assert mat[12, 13, 5] == 0
+        assert fill_enclosed(mat, close) == filled
+
 
 def test_bad_clouds_get_an_error_naming_the_file(val_bench, tmp_path):
     bad = tmp_path / "nolabel.ply"
@@ -154,6 +164,8 @@ def test_a_colmap_set_annotated_from_its_cloud_trains_and_evaluates(val_bench, s
     assert f.semantics.shape == (2, 64, 64, 16) and (f.mask_swarm >= f.mask_camera).all()
     assert set(np.unique(f.semantics)) >= {GROUND, BUILDING, FREE}
     assert f.mask_camera.mean() > 0.05
+    r = run("view", str(d), "--scene", "b", "--out", str(tmp_path / "sheet.png"))
+    assert r.returncode == 0 and (tmp_path / "sheet.png").stat().st_size > 10_000, r.stderr
     r = run("train", "--data", str(d), "--out", str(tmp_path / "run"), "--max-steps", "1", "--epochs", "1", "--quiet")
     assert r.returncode == 0, r.stderr
     r = run("eval", "--data", str(d), "--checkpoint", str(tmp_path / "run" / "model.pt"), "--quiet")

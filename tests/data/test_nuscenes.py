@@ -152,7 +152,15 @@ def test_a_training_step_and_an_eval_run_on_the_fixture(nus, tmp_path):
     assert r.returncode == 0, r.stderr
     figures = json.loads((tmp_path / "eval.json").read_text())
     assert figures["frames"] == 2 and figures["cv_bytes"]["transmissions"] == 2 * 2
-    assert 0.0 <= figures["collaborative_in_mask_swarm"]["miou"] <= 100.0
+    assert 0.0 <= figures["collaborative_in_mask_swarm"]["miou"] <= 1.0
+    # the exported graphs too (onnxruntime, no torch in the chain): the bundled model on the fixture
+    zoo = Path(__file__).resolve().parents[2] / "models" / "zoo" / "tiny"
+    r = subprocess.run([*CLI, "eval", "--data", str(nus), "--models", str(zoo), "--split", "val", "--json",
+                        str(tmp_path / "graphs.json"), "--quiet"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    graphs = json.loads((tmp_path / "graphs.json").read_text())
+    assert graphs["frames"] == 2 and graphs["blob_bytes"]["received"] == 2 * 2
+    assert graphs["collaborative_in_mask_swarm"]["miou"] > 0.15  # the bundled model sees this town (a share)
     r = subprocess.run([*CLI, "view", str(nus), "--scene", "scene_0001", "--frame", "1", "--out",
                         str(tmp_path / "sheet.png")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

@@ -3,7 +3,8 @@
 1. Stream a labelled cloud or mesh (`cloud.py`) into world voxels of edge `world_res`, class votes
    per voxel (`voxelize.WorldVoxels`).
 2. Per scene, cut the box that holds every UAV's ego grid and camera into a dense volume and fill
-   the interiors a surface cloud leaves hollow (`voxelize.fill_enclosed`).
+   the interiors a surface cloud leaves hollow (`voxelize.fill_enclosed`), its flood kept
+   `close_holes` voxels off the surfaces so that a sparse cloud's holes do not let it in.
 3. Per UAV-frame: `semantics` from sample points in each ego voxel (the generator's rule: free when
    no sample is solid, else the most frequent class), per-pixel depth by ray casting from each
    camera, `mask_camera` from its own cameras and `mask_swarm` from every camera of the swarm (the
@@ -60,8 +61,9 @@ class AnnotateConfig:
     label_field: str | None = None  # PLY property with the label (default: label, class, semantic, …)
     scenes: tuple[str, ...] = ()  # only these scenes (default: all)
     fill: bool = True  # fill enclosed interiors
+    close_holes: int = 1  # the fill's flood keeps this many voxels off solids (holes up to 2n wide stay shut)
     max_image_width: int = 1600  # depth is cast at most this wide (K scaled); 5472-px images need not be
-    chunk: int = 2_000_000  # points per chunk read from the cloud
+    chunk: int = 1_000_000  # points per chunk read from the cloud
     overwrite: bool = False  # redo scenes already marked done with other settings
 
     @property
@@ -70,7 +72,8 @@ class AnnotateConfig:
 
     def fingerprint(self) -> str:
         d = asdict(self)
-        d = {k: d[k] for k in ("cloud", "grid", "world_res", "label_map", "label_field", "fill", "max_image_width")}
+        d = {k: d[k] for k in ("cloud", "grid", "world_res", "label_map", "label_field", "fill", "close_holes",
+                          "max_image_width")}
         d["world_res"] = self.res
         try:
             st = os.stat(self.cloud)
@@ -220,7 +223,7 @@ def annotate(cfg: AnnotateConfig, progress: bool = True) -> dict:
         lower, shape = scene_box(ds, scene, frames, cfg.grid, cfg.res)
         mat = vox.dense(lower, shape)
         if cfg.fill:
-            filled += fill_enclosed(mat)
+            filled += fill_enclosed(mat, cfg.close_holes)
         for f in range(frames):
             p = ds.poses(scene, f)
             views = [[depth_view(p.world_from_cam(k, c), p.intrinsics[k, c], tuple(p.image_size[k, c]), mat, lower,

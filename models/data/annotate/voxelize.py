@@ -23,13 +23,14 @@ class WorldVoxels:
     def __init__(self, res: float) -> None:
         self.res = float(res)
         self.keys = np.zeros(0, np.int64)  # sorted, unique
-        self.votes = np.zeros((0, FREE), np.int64)  # [M, 6] points per class
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self.votes = np.zeros((0, FREE), np.int32)  # [M, 6] points per class
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # voxels not in keys yet
         self._pending_n = 0
         self.points = 0
 
     def add(self, xyz: np.ndarray, labels: np.ndarray) -> None:
-        """Points [n, 3] with our class ids [n] (free points are ignored)."""
+        """Points [n, 3] with our class ids [n] (free points are ignored). Votes for voxels already
+        known are added in place; new voxels wait in a list merged into the sorted keys from time to time."""
         keep = labels < FREE
         xyz, labels = xyz[keep], labels[keep]
         self.points += len(labels)
@@ -38,12 +39,18 @@ class WorldVoxels:
             raise ValueError(f"a point lies {np.abs(xyz).max():.0f} m from the origin, beyond the "
                              f"±{OFFSET * self.res:.0f} m this voxel size can index")
         key = ((idx[:, 0] + OFFSET) << (2 * BITS)) | ((idx[:, 1] + OFFSET) << BITS) | (idx[:, 2] + OFFSET)
+        del idx
         uniq, inv = np.unique(key, return_inverse=True)
-        votes = np.bincount(inv * FREE + labels, minlength=len(uniq) * FREE).reshape(-1, FREE)
-        self._pending.append((uniq, votes))
-        self._pending_n += len(uniq)
-        if self._pending_n > max(len(self.keys), 4_000_000):
-            self._merge()
+        votes = np.bincount(inv * FREE + labels, minlength=len(uniq) * FREE).reshape(-1, FREE).astype(np.int32)
+        pos = np.searchsorted(self.keys, uniq)
+        known = pos < len(self.keys)
+        known[known] = self.keys[pos[known]] == uniq[known]
+        self.votes[pos[known]] += votes[known]
+        if not known.all():
+            self._pending.append((uniq[~known], votes[~known]))
+            self._pending_n += int((~known).sum())
+            if self._pending_n > max(len(self.keys) // 4, 1_000_000):
+                self._merge()
 
     def _merge(self) -> None:
         if not self._pending:
@@ -52,8 +59,12 @@ class WorldVoxels:
         votes = np.concatenate([self.votes] + [v for _, v in self._pending])
         self._pending, self._pending_n = [], 0
         self.keys, inv = np.unique(keys, return_inverse=True)
-        self.votes = np.zeros((len(self.keys), FREE), np.int64)
-        np.add.at(self.votes, inv, votes)
+        if len(self.keys) == len(keys):  # no key twice: a permutation
+            self.votes = np.empty_like(votes)
+            self.votes[inv] = votes
+        else:
+            self.votes = np.zeros((len(self.keys), FREE), np.int32)
+            np.add.at(self.votes, inv, votes)
 
     def __len__(self) -> int:
         self._merge()
@@ -78,17 +89,32 @@ class WorldVoxels:
 
 
 @njit(cache=True, nogil=True)
-def _outside(mat):
-    """bool [nx, ny, nz]: empty voxels joined (6-neighbours, through empty voxels) to the volume's top
-    layer, the open sky. The sides are not: a building the box cuts stays closed by the cut. Forward
-    and backward sweeps until nothing changes."""
-    nx, ny, nz = mat.shape
-    out = np.zeros(mat.shape, np.bool_)
+def _grow(mask, into):
+    """mask | (6-neighbours of mask that `into` allows), a new array."""
+    nx, ny, nz = mask.shape
+    out = mask.copy()
     for i in range(nx):
         for j in range(ny):
             for k in range(nz):
-                if mat[i, j, k] == 0 and k == nz - 1:
+                if mask[i, j, k] or not into[i, j, k]:
+                    continue
+                if ((i > 0 and mask[i - 1, j, k]) or (i < nx - 1 and mask[i + 1, j, k])
+                        or (j > 0 and mask[i, j - 1, k]) or (j < ny - 1 and mask[i, j + 1, k])
+                        or (k > 0 and mask[i, j, k - 1]) or (k < nz - 1 and mask[i, j, k + 1])):
                     out[i, j, k] = True
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _flood(free):
+    """bool [nx, ny, nz]: voxels of `free` joined (6-neighbours, through `free`) to the top layer, the
+    open sky. The sides are not open: a building the box cuts stays closed by the cut. Forward and
+    backward sweeps until nothing changes."""
+    nx, ny, nz = free.shape
+    out = np.zeros(free.shape, np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            out[i, j, nz - 1] = free[i, j, nz - 1]
     changed = True
     while changed:
         changed = False
@@ -99,13 +125,28 @@ def _outside(mat):
                     j = b if sweep == 0 else ny - 1 - b
                     for c in range(nz):
                         k = c if sweep == 0 else nz - 1 - c
-                        if out[i, j, k] or mat[i, j, k] != 0:
+                        if out[i, j, k] or not free[i, j, k]:
                             continue
                         if ((i > 0 and out[i - 1, j, k]) or (i < nx - 1 and out[i + 1, j, k])
                                 or (j > 0 and out[i, j - 1, k]) or (j < ny - 1 and out[i, j + 1, k])
                                 or (k > 0 and out[i, j, k - 1]) or (k < nz - 1 and out[i, j, k + 1])):
                             out[i, j, k] = True
                             changed = True
+    return out
+
+
+def outside_air(mat: np.ndarray, close: int = 1) -> np.ndarray:
+    """bool [nx, ny, nz]: the empty voxels of `mat` open to the sky. With `close` = n, the flood
+    does not pass within n voxels of a solid one, and is then grown back by n into empty voxels:
+    so holes up to 2n voxels wide in a sampled surface do not let it in (gaps that narrow between
+    solids close too)."""
+    empty = mat == 0
+    blocked = ~empty
+    for _ in range(close):
+        blocked = _grow(blocked, np.ones_like(blocked))
+    out = _flood(~blocked)
+    for _ in range(close):
+        out = _grow(out, empty)
     return out
 
 
@@ -123,8 +164,8 @@ def _fill_down(mat, outside):
     return n
 
 
-def fill_enclosed(mat: np.ndarray) -> int:
+def fill_enclosed(mat: np.ndarray, close: int = 1) -> int:
     """Fill, in place, the empty voxels that no path of empty voxels joins to the open sky (building
-    and vehicle interiors, closed canopies, the ground under a building); each takes the class above it.
-    Returns the number filled."""
-    return int(_fill_down(mat, _outside(mat)))
+    and vehicle interiors, closed canopies, the ground under a building; `outside_air` for `close`);
+    each takes the class above it. Returns the number filled."""
+    return int(_fill_down(mat, outside_air(mat, close)))
