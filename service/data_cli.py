@@ -151,6 +151,9 @@ def _add_annotate(sub) -> None:
     p.add_argument("--label-field", help="PLY property holding the label (default: label, class, semantic, …)")
     p.add_argument("--scenes", metavar="A,B", help="only these scenes (default: all)")
     p.add_argument("--no-fill", action="store_true", help="do not fill the interiors a surface cloud leaves hollow")
+    p.add_argument("--no-boxes", action="store_true",
+                   help="do not paint the dataset's annotated boxes (nuScenes sample_annotation: vehicles in traffic) "
+                        "into each frame")
     p.add_argument("--close-holes", type=non_negative_int, default=1, metavar="N",
                    help="the fill's flood keeps N world voxels off surfaces, so holes up to 2N voxels wide in a "
                         "sampled surface stay shut (and gaps that narrow between solids are filled; default: 1)")
@@ -193,7 +196,7 @@ def cmd_annotate(args: argparse.Namespace) -> int:
     cfg = ann.AnnotateConfig(data=args.data, cloud=args.cloud, out=args.out, grid=grid, world_res=args.world_res,
                              label_map=args.label_map, label_field=args.label_field,
                              scenes=tuple(s for s in (args.scenes or "").split(",") if s), fill=not args.no_fill,
-                             close_holes=args.close_holes,
+                             close_holes=args.close_holes, boxes=not args.no_boxes,
                              max_image_width=args.max_image_width, chunk=args.chunk, overwrite=args.overwrite)
     try:
         summary = ann.annotate(cfg, progress=not args.quiet)
@@ -206,6 +209,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         line += (f" ({summary['points']:,} points → {summary['world_voxels']:,} world voxels of "
                  f"{summary['world_res']} m in {summary['voxelize_seconds']} s; labels in "
                  f"{summary['label_seconds']} s)")
+    if summary.get("boxes"):
+        line += f"; {summary['boxes']:,} annotated boxes painted"
     if skipped:
         line += f"; {len(skipped)} scene{'s' if len(skipped) != 1 else ''} already done with these settings"
     print(line)

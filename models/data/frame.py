@@ -91,3 +91,13 @@ def swarm_frame(poses: SwarmPoses, grid: EgoGrid, images: np.ndarray | None, lab
                       world_from_ego=poses.world_from_ego, position=poses.position, attitude=poses.attitude,
                       altitude=poses.altitude, semantics=labels["semantics"], mask_camera=labels["mask_camera"],
                       mask_swarm=labels["mask_swarm"], mask_lidar=labels.get("mask_lidar"))
+
+
+@dataclass(frozen=True)
+class Box:
+    """An annotated object at one frame (nuScenes' sample_annotation): a box in the world frame."""
+
+    centre: np.ndarray  # float64 [3] world, the box's middle
+    size: tuple[float, float, float]  # width, length, height (nuScenes' order), metres
+    rotation: np.ndarray  # float64 [3, 3] world from box (x along the length, y the width, z up)
+    label: int  # our class id

@@ -16,11 +16,16 @@ import numpy as np
 from mcop_edge.runtime import geometry as G
 
 from .descriptor import LAYOUTS, Layout, explicit_splits, layout_for_channels, parse_layout, read_json
-from .frame import SwarmPoses
+from mcop_edge.runtime.classes import CLASS_NAMES
+
+from .frame import Box, SwarmPoses
 from .real import RealDataset, dataset_root, ego_pose
 from .reader import DatasetError
 
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
+BOX_TABLES = ("sample_annotation", "instance", "category")  # optional: boxes for `mcop-edge annotate`
+# category-name prefix → our class, for boxes (the first match wins; other categories are skipped)
+BOX_CLASSES = {"vehicle.": "vehicle", "human.": "others", "movable_object.": "others", "static_object.": "others"}
 DEFAULT_VOXEL = 0.4  # the paper's voxel for its CARLA sets, used when the labels have no grid.json
 
 
@@ -30,12 +35,19 @@ class Tables:
     def __init__(self, folder: Path) -> None:
         self.folder = folder
         self.rows: dict[str, list[dict]] = {}
-        for name in TABLES:
-            rows = read_json(folder / f"{name}.json", "nuScenes table")
+        for name in TABLES + BOX_TABLES:
+            path = folder / f"{name}.json"
+            if name in BOX_TABLES and not path.is_file():
+                self.rows[name] = []
+                continue
+            rows = read_json(path, "nuScenes table")
             if not isinstance(rows, list) or not all(isinstance(r, dict) and "token" in r for r in rows):
-                raise DatasetError(f"{folder / f'{name}.json'} must be a list of records with a \"token\"")
+                raise DatasetError(f"{path} must be a list of records with a \"token\"")
             self.rows[name] = rows
         self.by_token = {name: {r["token"]: r for r in rows} for name, rows in self.rows.items()}
+        self.annotations: dict[str, list[dict]] = {}
+        for r in self.rows["sample_annotation"]:
+            self.annotations.setdefault(r.get("sample_token"), []).append(r)
 
     def get(self, table: str, token: str, referrer: str) -> dict:
         """The record `token` of `table`; DatasetError naming the files when the token dangles."""
@@ -159,6 +171,30 @@ class NuScenesDataset(RealDataset):
         except KeyError:
             raise DatasetError(f"sample {sample} of scene {scene} has no key-frame {channel} image in "
                                f"sample_data.json") from None
+
+    def boxes(self, scene: str, frame: int) -> list[Box]:
+        """The sample's annotated boxes whose category maps to one of our classes (`box_classes` in the
+        descriptor, default BOX_CLASSES); what `mcop-edge annotate` paints into each frame."""
+        self._check_frame(scene, frame)
+        tables, chain = self._samples[scene]
+        classes = self.descriptor.get("box_classes", BOX_CLASSES)
+        out = []
+        for a in tables.annotations.get(chain[frame], []):
+            where = f"{tables.folder / 'sample_annotation.json'} (record {a.get('token')})"
+            inst = tables.get("instance", a.get("instance_token"), where)
+            name = tables.get("category", inst.get("category_token"), f"{tables.folder / 'instance.json'}").get("name", "")
+            cls = next((c for prefix, c in classes.items() if name.startswith(prefix)), None)
+            if cls is None:
+                continue
+            if cls not in CLASS_NAMES[:-1]:
+                raise DatasetError(f"{self.descriptor['_dir']}: box_classes maps {name!r} to {cls!r}; choose one of "
+                                   f"{CLASS_NAMES[:-1]}")
+            try:
+                out.append(Box(np.array(a["translation"], dtype=np.float64), tuple(float(v) for v in a["size"]),
+                               G.rotation_from_quaternion(a["rotation"]), CLASS_NAMES.index(cls)))
+            except (KeyError, TypeError, ValueError) as e:
+                raise DatasetError(f"{where}: not a box (translation, size, rotation): {e}") from None
+        return out
 
     def label_dir(self, scene: str, frame: int) -> str:
         self._check_frame(scene, frame)

@@ -97,6 +97,10 @@ class RealDataset:
     def image_paths(self, scene: str, frame: int) -> list[list[Path]]:
         raise NotImplementedError
 
+    def boxes(self, scene: str, frame: int) -> list:
+        """Annotated objects of the frame (`frame.Box`); none unless the format has them."""
+        return []
+
     def label_dir(self, scene: str, frame: int) -> str:
         raise NotImplementedError
 

@@ -9,7 +9,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mcop_edge.models.data.synth.generate import scene_town
+from mcop_edge.models.data.synth.presets import get_preset
 from mcop_edge.models.data.synth.surface import surface_cloud as synth_surface_cloud  # noqa: F401 (re-exported)
+
+
+def vehicle_boxes(v, t: float, half: float, ground: float) -> list[tuple[list[float], list[float]]]:
+    """(centre, [width, length, height]) of a generated vehicle's body and cabin at time t, the boxes
+    `synth/town.paint_vehicle` paints (its cabin: 0.55 of the length, 0.9 of the width, set back)."""
+    cx, cy = v.centre_at(t, half)
+    out = [([cx, cy, ground + v.body_height / 2], [v.width, v.length, v.body_height])]
+    if v.height > v.body_height:
+        off = -0.1 * v.length * v.direction
+        ox, oy = (off, 0.0) if v.axis == 0 else (0.0, off)
+        h = v.height - v.body_height
+        out.append(([cx + ox, cy + oy, ground + v.body_height + h / 2], [0.9 * v.width, 0.55 * v.length, h]))
+    return out
 
 
 def write_ply(path: Path, xyz: np.ndarray, labels: np.ndarray, fmt: str = "binary_little_endian",
@@ -92,11 +107,13 @@ LABEL_MAP = {"0": "others", "11": "ground", "15": "building", "16": "vegetation"
 
 def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], channel: str = "UAV_{}",
                    version: str = "v1.0-trainval", labels: bool = True, source_ids: bool = True,
-                   image_size: tuple[int, int] | None = None) -> Path:
+                   image_size: tuple[int, int] | None = None, boxes: bool = False) -> Path:
     """A nuScenes-format copy of one synthetic scene: one sample per frame, one camera per UAV on
     `channel`.format(k + 1), the UAV body in ego_pose and the camera mount in calibrated_sensor;
     with `labels`, Occ3D-style gts/<scene>/<sample token>/<UAV>/labels.npz (source class ids). With
-    `image_size` (W, H) the images are resized to it and the intrinsics scaled (pixel centres at integers)."""
+    `image_size` (W, H) the images are resized to it and the intrinsics scaled (pixel centres at integers).
+    With `boxes`, every vehicle of the town at every frame is a sample_annotation (two boxes for a car:
+    its body and its cabin, as the generator paints them), with instance and category tables."""
     index = json.loads((bench / "index.json").read_text())
     frames = next(s["frames"] for s in index["scenes"] if s["name"] == scene)
     tables = {t: [] for t in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")}
@@ -106,8 +123,24 @@ def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], ch
     sample_tokens = [f"{scene}-s{f:03d}" for f in range(frames)]
     for k in uavs:
         tables["sensor"].append({"token": f"sensor{k}", "channel": channel.format(k + 1), "modality": "camera"})
+    if boxes:
+        tables.update(sample_annotation=[], instance=[], category=[{"token": "cat-car", "name": "vehicle.car"},
+                                                                    {"token": "cat-ped", "name": "human.adult"}])
+        info = json.loads((bench / "scenes" / scene / "scene.json").read_text())
+        preset = get_preset(index["preset"])
+        town = scene_town(info["seed"], index["preset"])
+        for n in range(len(town.vehicles)):
+            tables["instance"].append({"token": f"{scene}-veh{n}", "category_token": "cat-car", "nbr_annotations": frames})
     for f, token in enumerate(sample_tokens):
         stamp = _meta(bench, scene, f, uavs[0])["timestamp_us"]
+        if boxes:
+            for n, v in enumerate(town.vehicles):
+                for part, (centre, size) in enumerate(vehicle_boxes(v, f * preset.frame_dt, town.static.half,
+                                                                    town.static.res)):
+                    tables["sample_annotation"].append({
+                        "token": f"{token}-veh{n}-{part}", "sample_token": token, "instance_token": f"{scene}-veh{n}",
+                        "translation": centre, "size": size,
+                        "rotation": [1.0, 0.0, 0.0, 0.0] if v.axis == 0 else [np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]})
         tables["sample"].append({"token": token, "timestamp": stamp, "scene_token": scene_token,
                                  "prev": sample_tokens[f - 1] if f else "",
                                  "next": sample_tokens[f + 1] if f + 1 < frames else ""})

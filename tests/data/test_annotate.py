@@ -1,6 +1,6 @@
 """`mcop-edge annotate`: labels from a labelled cloud of a generated scene reproduce the generator's
-labels and masks; clouds are read in bounded memory in every format; meshes are sampled and their
-interiors filled; a run resumes; a COLMAP set becomes trainable."""
+labels and masks; annotated boxes bring moving traffic; clouds are read in bounded memory in every
+format; meshes are sampled and their interiors filled; a run resumes; a COLMAP set becomes trainable."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ import pytest
 
 from mcop_edge.models.data.annotate import cloud as C
 from mcop_edge.models.data.annotate.voxelize import WorldVoxels, fill_enclosed
-from mcop_edge.models.data.reader import SynthDataset
+from mcop_edge.models.data.reader import DatasetError, SynthDataset
 from mcop_edge.models.data.source import open_dataset
 from mcop_edge.runtime import geometry as G
-from mcop_edge.runtime.classes import BUILDING, FREE, GROUND
+from mcop_edge.runtime.classes import BUILDING, FREE, GROUND, VEHICLE
 
-from .formats import synth_surface_cloud, write_colmap, write_ply
+from .formats import synth_surface_cloud, write_colmap, write_nuscenes, write_ply
 
 CLI = [sys.executable, "-m", "mcop_edge.service.cli"]
 
@@ -170,3 +170,32 @@ def test_a_colmap_set_annotated_from_its_cloud_trains_and_evaluates(val_bench, s
     assert r.returncode == 0, r.stderr
     r = run("eval", "--data", str(d), "--checkpoint", str(tmp_path / "run" / "model.pt"), "--quiet")
     assert r.returncode == 0 and "mIoU" in r.stdout, r.stdout + r.stderr
+
+
+def test_annotated_boxes_bring_the_traffic_a_static_town_cloud_lacks(tiny_bench, tmp_path):
+    bench = Path(tiny_bench["out"])
+    d = write_nuscenes(bench, "scene_0000", tmp_path / "swarm", (0, 1, 2, 3), labels=False, boxes=True)
+    layout = {"uavs": {f"UAV_{k}": {"front": f"UAV_{k}"} for k in range(1, 5)}}
+    (d / "mcop-dataset.json").write_text(json.dumps({"source": "nuscenes", "layout": layout,
+                                                     "splits": {"train": ["scene_0000"]}}))
+    xyz, labels = synth_surface_cloud(bench, "scene_0000", None)  # the town without its vehicles
+    write_ply(d / "town.ply", xyz, labels)
+    truth = SynthDataset(bench)
+    for flag, vehicle_iou in (([], 0.95), (["--no-boxes"], 0.0)):
+        out = tmp_path / f"gts{len(flag)}"
+        r = run("annotate", str(d), "--cloud", str(d / "town.ply"), "--preset", "tiny", "--world-res", "0.5",
+                "--out", str(out), "--quiet", *flag)
+        assert r.returncode == 0, r.stderr
+        assert ("annotated boxes painted" in r.stdout) == (not flag)
+        for frame in range(2):  # the traffic moves between the frames
+            g = truth.load("scene_0000", frame, images=False)
+            for k in range(4):
+                with np.load(out / "scene_0000" / f"scene_0000-s{frame:03d}" / f"UAV_{k + 1}" / "labels.npz") as z:
+                    sem = z["semantics"]
+                ours, theirs = sem == VEHICLE, g.semantics[k] == VEHICLE
+                iou = (ours & theirs).sum() / max((ours | theirs).sum(), 1)
+                assert iou >= vehicle_iou if not flag else iou == 0.0, (frame, k, iou)
+    ds = open_dataset(d)  # labels elsewhere (--out): the set itself has none yet, and says so
+    assert ds.grid is None
+    with pytest.raises(DatasetError, match="has no labels yet"):
+        ds.load("scene_0000", 0)

@@ -5,7 +5,8 @@
 2. Per scene, cut the box that holds every UAV's ego grid and camera into a dense volume and fill
    the interiors a surface cloud leaves hollow (`voxelize.fill_enclosed`), its flood kept
    `close_holes` voxels off the surfaces so that a sparse cloud's holes do not let it in.
-3. Per UAV-frame: `semantics` from sample points in each ego voxel (the generator's rule: free when
+3. Per frame, paint the dataset's annotated boxes (vehicles in traffic, which a static cloud of the
+   town cannot hold: nuScenes' sample_annotation) into the volume, then per UAV: `semantics` from sample points in each ego voxel (the generator's rule: free when
    no sample is solid, else the most frequent class), per-pixel depth by ray casting from each
    camera, `mask_camera` from its own cameras and `mask_swarm` from every camera of the swarm (the
    generator's visibility test, `synth/labels.py`).
@@ -34,7 +35,7 @@ from ..occ3d import GRID_FILE
 from ..synth.labels import DepthView, observed
 from ..synth.raycast import cast, ego_semantics
 from . import cloud as C
-from .voxelize import MAT_CLASS, WorldVoxels, fill_enclosed
+from .voxelize import MAT_CLASS, WorldVoxels, fill_enclosed, paint_boxes, unpaint
 
 # Label grids per dataset (the paper's voxel sizes and ranges; the heights are ours, the paper gives none)
 GRID_PRESETS = {
@@ -62,6 +63,7 @@ class AnnotateConfig:
     scenes: tuple[str, ...] = ()  # only these scenes (default: all)
     fill: bool = True  # fill enclosed interiors
     close_holes: int = 1  # the fill's flood keeps this many voxels off solids (holes up to 2n wide stay shut)
+    boxes: bool = True  # paint the dataset's annotated boxes (nuScenes sample_annotation) into each frame
     max_image_width: int = 1600  # depth is cast at most this wide (K scaled); 5472-px images need not be
     chunk: int = 1_000_000  # points per chunk read from the cloud
     overwrite: bool = False  # redo scenes already marked done with other settings
@@ -73,7 +75,7 @@ class AnnotateConfig:
     def fingerprint(self) -> str:
         d = asdict(self)
         d = {k: d[k] for k in ("cloud", "grid", "world_res", "label_map", "label_field", "fill", "close_holes",
-                          "max_image_width")}
+                          "boxes", "max_image_width")}
         d["world_res"] = self.res
         try:
             st = os.stat(self.cloud)
@@ -226,6 +228,9 @@ def annotate(cfg: AnnotateConfig, progress: bool = True) -> dict:
             filled += fill_enclosed(mat, cfg.close_holes)
         for f in range(frames):
             p = ds.poses(scene, f)
+            boxes = ds.boxes(scene, f) if cfg.boxes and hasattr(ds, "boxes") else []
+            painted = paint_boxes(mat, lower, cfg.res, boxes)
+            summary["boxes"] = summary.get("boxes", 0) + len(boxes)
             views = [[depth_view(p.world_from_cam(k, c), p.intrinsics[k, c], tuple(p.image_size[k, c]), mat, lower,
                                  cfg.res, cfg.max_image_width) for c in range(p.cam_from_ego.shape[1])]
                      for k in range(p.num_uavs)]
@@ -238,6 +243,7 @@ def annotate(cfg: AnnotateConfig, progress: bool = True) -> dict:
                       mask_swarm=observed(cfg.grid, w_e, peers, already=mask_camera))
                 bar.update(1)
                 summary["uav_frames"] += 1
+            unpaint(mat, painted)
         _write_json(out / MARKERS / f"{scene}.json", {"fingerprint": fp, "frames": frames,
                                                       "box_lower": lower.tolist(), "box_shape": list(shape)})
         summary["scenes_done"].append(scene)

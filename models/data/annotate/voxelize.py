@@ -169,3 +169,33 @@ def fill_enclosed(mat: np.ndarray, close: int = 1) -> int:
     and vehicle interiors, closed canopies, the ground under a building; `outside_air` for `close`);
     each takes the class above it. Returns the number filled."""
     return int(_fill_down(mat, outside_air(mat, close)))
+
+
+def paint_boxes(mat: np.ndarray, lower: np.ndarray, res: float, boxes) -> tuple[np.ndarray, np.ndarray]:
+    """Set, in place, every voxel whose centre lies inside a box (`frame.Box`, world frame) to its
+    class; returns (flat indices, previous values) for `unpaint`. Later boxes win where boxes overlap."""
+    touched, before = [], []
+    shape = np.asarray(mat.shape)
+    for b in boxes:
+        half = np.array([b.size[1], b.size[0], b.size[2]]) / 2.0  # length along x, width along y, height along z
+        reach = np.abs(b.rotation) @ half  # the box's world-axis half extent
+        lo = np.maximum(np.floor((b.centre - reach - lower) / res - 0.5).astype(np.int64), 0)
+        hi = np.minimum(np.ceil((b.centre + reach - lower) / res + 0.5).astype(np.int64), shape)
+        if np.any(hi <= lo):
+            continue
+        idx = np.stack(np.meshgrid(*[np.arange(a, c) for a, c in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+        local = (lower + (idx + 0.5) * res - b.centre) @ b.rotation  # [n, 3] in the box frame
+        idx = idx[np.all(np.abs(local) <= half, axis=1)]
+        flat = np.ravel_multi_index(tuple(idx.T), mat.shape)
+        touched.append(flat)
+        before.append(mat.reshape(-1)[flat].copy())
+        mat.reshape(-1)[flat] = b.label + 1
+    if not touched:
+        return np.zeros(0, np.int64), np.zeros(0, np.uint8)
+    return np.concatenate(touched), np.concatenate(before)
+
+
+def unpaint(mat: np.ndarray, painted: tuple[np.ndarray, np.ndarray]) -> None:
+    """Undo `paint_boxes` (in reverse, so overlapping boxes restore the original value)."""
+    flat, before = painted
+    mat.reshape(-1)[flat[::-1]] = before[::-1]

@@ -13,17 +13,19 @@ from .generate import scene_town
 from .presets import get_preset
 
 
-def surface_cloud(bench: Path, scene: str, frame: int, per_voxel: int = 2,
+def surface_cloud(bench: Path, scene: str, frame: int | None, per_voxel: int = 2,
                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Points (world, float64 [P, 3]) and our class ids uint8 [P] on the surface of scene `scene` of
-    a benchmark at `frame`: `per_voxel` random points inside every solid scene voxel with an air
+    a benchmark at `frame` (None: the static town, without its vehicles, as a town mesh exported
+    from a simulator is): `per_voxel` random points inside every solid scene voxel with an air
     6-neighbour (beyond the sides and the top is air, below the volume is ground). Interiors carry
     no points."""
     bench = Path(bench)
     index = json.loads((bench / "index.json").read_text())
     info = json.loads((bench / "scenes" / scene / "scene.json").read_text())
     preset = get_preset(index["preset"])
-    vol = scene_town(info["seed"], index["preset"]).volume_at(frame * preset.frame_dt)
+    town = scene_town(info["seed"], index["preset"])
+    vol = town.static if frame is None else town.volume_at(frame * preset.frame_dt)
     solid = vol.mat != 0
     air = ~solid
     exposed = np.zeros_like(solid)
