@@ -7,7 +7,7 @@
   binary PLY and annotated in a child process; its peak RSS against the size of the points.
 
 python -m mcop_edge.models.data.annotate.bench --data data/tiny --split val [--world-res 0.5]
-       [--big-points 20000000] [--json FILE]
+       [--big-points 2000000,20000000,100000000] [--no-accuracy] [--json FILE]
 """
 
 from __future__ import annotations
@@ -70,13 +70,39 @@ def compare(out: Path, truth, scene: str) -> list[dict]:
     return rows
 
 
+def big_run(a, scene: str, target: int, ds: SynthDataset, tmp: Path) -> dict:
+    """Annotate a cloud of about `target` points (jittered copies of the scene's surface cloud) written
+    as a binary PLY, copy by copy so that this process holds one copy at a time."""
+    xyz, labels = surface_cloud(Path(a.data), scene, 0)
+    copies = int(np.ceil(target / len(xyz)))
+    rng = np.random.default_rng(0)
+    big = tmp / "big.ply"
+    with big.open("wb") as fh:
+        fh.write((f"ply\nformat binary_little_endian 1.0\nelement vertex {copies * len(xyz)}\nproperty float x\n"
+                  "property float y\nproperty float z\nproperty uchar label\nend_header\n").encode())
+        for _ in range(copies):
+            rec = np.empty(len(xyz), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "u1")])
+            jitter = xyz + rng.uniform(-0.04, 0.04, xyz.shape)
+            rec["x"], rec["y"], rec["z"], rec["label"] = jitter[:, 0], jitter[:, 1], jitter[:, 2], labels
+            fh.write(rec.tobytes())
+    n = copies * len(xyz)
+    out = tmp / f"gts_big_{n}"
+    seconds, rss = annotate(a.data, big, out, scene, a.world_res)
+    size = big.stat().st_size
+    big.unlink()
+    return {"points": n, "file_MiB": round(size / 2**20), "points_as_float64_MiB": round(n * 4 * 8 / 2**20),
+            "seconds": round(seconds, 1), "peak_rss_MiB": round(rss),
+            "min_of": compare(out, ds.load(scene, 0, images=False), scene)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mcop_edge.models.data.annotate.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="val")
     p.add_argument("--world-res", type=float)
-    p.add_argument("--big-points", type=int, default=0)
+    p.add_argument("--big-points", default="", help="comma-separated cloud sizes for the memory runs, e.g. 20000000")
+    p.add_argument("--no-accuracy", action="store_true", help="only the memory runs")
     p.add_argument("--json")
     a = p.parse_args(argv)
     ds = SynthDataset(a.data, split=a.split)
@@ -84,37 +110,19 @@ def main(argv: list[str] | None = None) -> int:
     report = {"data": a.data, "split": a.split, "world_res": a.world_res, "scenes": {}}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for scene in scenes:
+        for scene in [] if a.no_accuracy else scenes:
             xyz, labels = surface_cloud(Path(a.data), scene, 0)
             write_ply(tmp / f"{scene}.ply", xyz, labels)
             seconds, rss = annotate(a.data, tmp / f"{scene}.ply", tmp / "gts", scene, a.world_res)
             rows = compare(tmp / "gts", ds.load(scene, 0, images=False), scene)
             report["scenes"][scene] = {"points": len(xyz), "seconds": round(seconds, 1), "peak_rss_MiB": round(rss),
-                                       "uav_frames": ds.load(scene, 0, images=False).num_uavs * ds.scene_frames()[scene],
+                                       "uav_frames": len(ds.poses(scene, 0).uav_names) * ds.scene_frames()[scene],
                                        **{k: round(min(r[k] for r in rows), 4) for k in rows[0]}}
             print(scene, report["scenes"][scene], flush=True)
-        if a.big_points:
-            scene = scenes[0]
-            xyz, labels = surface_cloud(Path(a.data), scene, 0)
-            copies = int(np.ceil(a.big_points / len(xyz)))
-            rng = np.random.default_rng(0)
-            big = tmp / "big.ply"
-            with big.open("wb") as fh:  # written copy by copy: this process holds one copy at a time
-                head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {copies * len(xyz)}\nproperty float x\n"
-                        "property float y\nproperty float z\nproperty uchar label\nend_header\n")
-                fh.write(head.encode())
-                for _ in range(copies):
-                    rec = np.empty(len(xyz), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "u1")])
-                    jitter = xyz + rng.uniform(-0.04, 0.04, xyz.shape)
-                    rec["x"], rec["y"], rec["z"], rec["label"] = jitter[:, 0], jitter[:, 1], jitter[:, 2], labels
-                    fh.write(rec.tobytes())
-            n = copies * len(xyz)
-            seconds, rss = annotate(a.data, big, tmp / "gts_big", scene, a.world_res)
-            report["big"] = {"points": n, "file_MiB": round(big.stat().st_size / 2**20),
-                             "points_as_float64_MiB": round(n * 4 * 8 / 2**20), "seconds": round(seconds, 1),
-                             "peak_rss_MiB": round(rss), "min_of": compare(tmp / "gts_big", ds.load(scene, 0,
-                                                                                                   images=False), scene)}
-            print("big", {k: v for k, v in report["big"].items() if k != "min_of"}, flush=True)
+        report["big"] = []
+        for target in [int(v) for v in a.big_points.split(",") if v]:
+            report["big"].append(big_run(a, scenes[0], target, ds, tmp))
+            print("big", {k: v for k, v in report["big"][-1].items() if k != "min_of"}, flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(report, indent=1) + "\n")
     return 0
