@@ -6,7 +6,8 @@ everything down.
 
 Frame 0 takes each UAV's pose from its autopilot over MAVLink. Later frames send the benchmark's
 pose with the request (the UAVs have moved on from where the autopilots hover).
-It reads the benchmark's files directly (meta.json, images, labels.npz): no torch, no models/.
+It reads the benchmark's files directly (meta.json, images, labels.npz): no torch, no models/. A real
+dataset (nuScenes format, COLMAP) is read through the training side's readers (`demo_real.py`).
 """
 
 from __future__ import annotations
@@ -52,7 +53,15 @@ class UavFrame:
     pitch: float
     roll: float
     cameras: list[dict]  # [[cameras]] entries of the daemon's TOML
-    labels: Path
+    labels: Path | dict  # labels.npz, or its arrays (semantics, mask_camera, mask_swarm) on the model's grid
+
+
+def truth_of(u: UavFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(semantics, mask_camera, mask_swarm) of a UAV-frame."""
+    if isinstance(u.labels, dict):
+        return u.labels["semantics"], u.labels["mask_camera"], u.labels["mask_swarm"]
+    with np.load(u.labels) as z:
+        return z["semantics"], z["mask_camera"], z["mask_swarm"]
 
 
 def uav_frame(bench: Path, scene: str, frame: int, k: int) -> UavFrame:
@@ -177,22 +186,33 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
              frames: int = 3, scene: str | None = None, base_port: int = 8101, mavlink_port: int = 14551,
              log=print) -> dict:
     bench = Path(data)
-    index_path = bench / "index.json"
-    if not index_path.is_file():
-        raise DemoError(f"{bench} is not a benchmark (no index.json); make one with `mcop-edge synth --out {bench}`")
-    index = json.loads(index_path.read_text())
-    scenes = {s["name"]: s for s in index["scenes"]}
+    if (bench / "index.json").is_file():
+        index = json.loads((bench / "index.json").read_text())
+        scenes = {s["name"]: (s["frames"], s["uavs"]) for s in index["scenes"]}
+        default = first_val_scene(index)
+
+        def frame_of(scene: str, f: int, k: int) -> UavFrame:
+            return uav_frame(bench, scene, f, k)
+    elif bench.exists():
+        from .demo_real import RealFrames
+
+        real = RealFrames(bench, models, DemoError)
+        scenes, default, frame_of = real.scenes(), real.default_scene(), real.uav_frame
+    else:
+        raise DemoError(f"{bench} is not a benchmark (no index.json) and no dataset; make one with "
+                        f"`mcop-edge synth --out {bench}`")
     if scene is None:
-        scene = first_val_scene(index)
+        scene = default
     if scene not in scenes:
         raise DemoError(f"no scene {scene!r} in {bench}")
-    K = scenes[scene]["uavs"] if uavs is None else min(uavs, scenes[scene]["uavs"])
-    frames = min(frames, scenes[scene]["frames"])
+    n_frames, n_uavs = scenes[scene]
+    K = n_uavs if uavs is None else min(uavs, n_uavs)
+    frames = min(frames, n_frames)
     if K < 2:
         raise DemoError("a swarm needs at least 2 UAVs")
     outdir = Path(out)
     outdir.mkdir(parents=True, exist_ok=True)
-    first = [uav_frame(bench, scene, 0, k) for k in range(K)]
+    first = [frame_of(scene, 0, k) for k in range(K)]
     urls = [f"http://127.0.0.1:{base_port + k}" for k in range(K)]
     procs: list[subprocess.Popen] = []
     logs = []
@@ -214,18 +234,18 @@ def run_demo(data: str, models: str = "models/zoo/tiny", out: str = "demo_out", 
         log(f"started {K} daemons on ports {base_port}..{base_port + K - 1} and {K} simulated autopilots "
             f"(MAVLink UDP {mavlink_port}..{mavlink_port + K - 1}); waiting for models and poses")
         wait_ready(urls, 120.0, procs)
-        result = _play(bench, scene, frames, K, urls, outdir, log)
+        result = _play(frame_of, scene, frames, K, urls, outdir, log)
     finally:
         stop_processes(procs, logs)
     log(f"stopped {len(procs)} processes")
     return result
 
 
-def _play(bench: Path, scene: str, frames: int, K: int, urls: list[str], outdir: Path, log) -> dict:
+def _play(frame_of, scene: str, frames: int, K: int, urls: list[str], outdir: Path, log) -> dict:
     alone_cam, alone, together = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
     rows, sizes, lat_alone, lat_collab, tiles = [], [], [], [], []
     for f in range(frames):
-        ufs = [uav_frame(bench, scene, f, k) for k in range(K)]
+        ufs = [frame_of(scene, f, k) for k in range(K)]
         t_us = int(time.time() * 1e6)
         pose_fields = [{} if f == 0 else {"pose": u.pose_json} for u in ufs]  # frame 0: pose over MAVLink
         for k, u in enumerate(ufs):
@@ -234,8 +254,7 @@ def _play(bench: Path, scene: str, frames: int, K: int, urls: list[str], outdir:
             if status != 200:
                 raise DemoError(f"/v1/frame on UAV {k + 1}: {status} {body[:300]!r}")
         for k, u in enumerate(ufs):
-            with np.load(u.labels) as z:
-                sem, m_cam, m_swarm = z["semantics"], z["mask_camera"], z["mask_swarm"]
+            sem, m_cam, m_swarm = truth_of(u)
             out = {}
             for collab in (False, True):
                 t0 = time.perf_counter()

@@ -107,7 +107,8 @@ LABEL_MAP = {"0": "others", "11": "ground", "15": "building", "16": "vegetation"
 
 def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], channel: str = "UAV_{}",
                    version: str = "v1.0-trainval", labels: bool = True, source_ids: bool = True,
-                   image_size: tuple[int, int] | None = None, boxes: bool = False) -> Path:
+                   image_size: tuple[int, int] | None = None, boxes: bool = False,
+                   mask_swarm: bool = False) -> Path:
     """A nuScenes-format copy of one synthetic scene: one sample per frame, one camera per UAV on
     `channel`.format(k + 1), the UAV body in ego_pose and the camera mount in calibrated_sensor;
     with `labels`, Occ3D-style gts/<scene>/<sample token>/<UAV>/labels.npz (source class ids). With
@@ -179,9 +180,10 @@ def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], ch
                     lut = np.array([SOURCE_IDS[c] for c in range(7)], np.uint8)
                     gdir = out / "gts" / scene / token / ch
                     gdir.mkdir(parents=True, exist_ok=True)
+                    extra = {"mask_swarm": z["mask_swarm"]} if mask_swarm else {}
                     np.savez_compressed(gdir / "labels.npz", semantics=lut[sem] if source_ids else sem,
                                         mask_camera=z["mask_camera"].astype(np.uint8),
-                                        mask_lidar=z["mask_camera"].astype(np.uint8))
+                                        mask_lidar=z["mask_camera"].astype(np.uint8), **extra)
     tables["scene"].append({"token": scene_token, "log_token": "log0", "nbr_samples": frames, "name": scene,
                             "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
                             "description": "a synthetic town"})

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -165,3 +166,23 @@ def test_a_training_step_and_an_eval_run_on_the_fixture(nus, tmp_path):
                         str(tmp_path / "sheet.png")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "sheet.png").stat().st_size > 10_000
+
+
+def test_the_demo_plays_a_nuscenes_swarm_through_real_daemons(nus, tmp_path):
+    from tests.service.test_daemon import free_port
+
+    port, mav = free_port(), free_port(socket.SOCK_DGRAM)
+    zoo = Path(__file__).resolve().parents[2] / "models" / "zoo" / "tiny"
+    r = subprocess.run([*CLI, "demo", "--data", str(nus), "--models", str(zoo), "--out", str(tmp_path / "demo"),
+                        "--frames", "2", "--port", str(port), "--mavlink-port", str(mav), "--json",
+                        str(tmp_path / "demo.json")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads((tmp_path / "demo.json").read_text())
+    assert result["scene"] == "scene_0001" and result["uavs"] == 2 and result["frames"] == 2  # the val scene
+    assert result["bytes_per_transmission"]["count"] == 2 * 2 and "stopped 4 processes" in r.stdout
+    assert 0 < result["miou_alone_in_mask_camera"] <= 100
+    # the same frames through the in-process chain of the exported graphs: the daemons' labels agree
+    r2 = subprocess.run([*CLI, "eval", "--data", str(nus), "--models", str(zoo), "--split", "val", "--json",
+                         str(tmp_path / "graphs.json"), "--quiet"], capture_output=True, text=True, timeout=600)
+    graphs = json.loads((tmp_path / "graphs.json").read_text())
+    assert abs(graphs["single_in_mask_camera"]["miou"] * 100 - result["miou_alone_in_mask_camera"]) < 0.5, r2.stderr
