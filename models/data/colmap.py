@@ -85,6 +85,7 @@ class ColmapDataset(RealDataset):
         if not isinstance(entries, list) or not entries:
             raise DatasetError(f"{self.where}: \"scenes\" must be a list of scene objects")
         self.camera_names = CAMERA_NAMES
+        self._stamps: dict[str, int] = {}  # image name → timestamp µs, where the grouping had them
         self._scenes: dict[str, dict] = {}
         self._frames, self._split = {}, {}
         uav_names = None
@@ -99,10 +100,8 @@ class ColmapDataset(RealDataset):
             self._split[scene["name"]] = scene["split"]
         self.uav_names = tuple(uav_names)
         self.image_size = None
-        ground = d.get("ground_z", "auto")
-        self._ground = ground
         self._finish(split, None)
-        self.ground_z = self._ground_z(ground)
+        self.ground_z = self._ground_z(d.get("ground_z", "auto"))
 
     def _read_scene(self, e: dict, i: int) -> dict:
         model = self.root / e.get("model", "sparse/0" if (self.root / "sparse/0").is_dir() else
@@ -213,7 +212,7 @@ class ColmapDataset(RealDataset):
                 for u, n in zip(uavs[1:], row[1:]):
                     used[u].add(series[u].index(n))
                 out.append(tuple(row))
-        self._stamps = getattr(self, "_stamps", {}) | stamps
+        self._stamps.update(stamps)
         return out
 
     def _ground_z(self, ground) -> float:
@@ -265,8 +264,7 @@ class ColmapDataset(RealDataset):
             w_e[k, 2, 3] = self.ground_z
             altitude[k] = position[k, 2] - self.ground_z
             cam_from_ego[k, 0] = G.invert_rigid(w_c) @ w_e[k]
-        stamps = getattr(self, "_stamps", {})
-        return SwarmPoses(scene=scene, frame=frame, timestamp_us=int(stamps.get(names[0], frame)),
+        return SwarmPoses(scene=scene, frame=frame, timestamp_us=int(self._stamps.get(names[0], frame)),
                           uav_names=self.uav_names, camera_names=self.camera_names, image_size=size, intrinsics=intr,
                           cam_from_ego=cam_from_ego, world_from_ego=w_e, position=position, attitude=attitude,
                           altitude=altitude)

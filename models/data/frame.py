@@ -101,3 +101,17 @@ class Box:
     size: tuple[float, float, float]  # width, length, height (nuScenes' order), metres
     rotation: np.ndarray  # float64 [3, 3] world from box (x along the length, y the width, z up)
     label: int  # our class id
+
+
+class FrameIndex:
+    """`len(ds)` and `ds[i]` over a reader's `keys` [(scene, frame)], loading through its `load`."""
+
+    keys: list[tuple[str, int]]
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def __getitem__(self, i: int) -> SwarmFrame:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame {i} out of range for {len(self)} frames")
+        return self.load(*self.keys[i])

@@ -10,7 +10,7 @@ import numpy as np
 
 from mcop_edge.runtime.grid import EgoGrid
 
-from .frame import SwarmFrame, SwarmPoses
+from .frame import FrameIndex, SwarmFrame, SwarmPoses
 from .synth import GENERATOR_NAME, GENERATOR_VERSION
 
 SPLITS = ("train", "val", "test")
@@ -20,7 +20,7 @@ class DatasetError(ValueError):
     """A benchmark folder that is missing, of another version, or damaged; the message says which."""
 
 
-class SynthDataset:
+class SynthDataset(FrameIndex):
     """Frames of a generated benchmark, optionally of one split; `ds[i]` is a `SwarmFrame`."""
 
     def __init__(self, root: str | Path, split: str | None = None) -> None:
@@ -73,13 +73,6 @@ class SynthDataset:
         """The split (train, val or test) that `scene` belongs to."""
         return self._split[scene]
 
-    def __len__(self) -> int:
-        return len(self.keys)
-
-    def __getitem__(self, i: int) -> SwarmFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"frame {i} out of range for {len(self)} frames")
-        return self.load(*self.keys[i])
 
     def load(self, scene: str, frame: int, images: bool = True, labels: bool = True) -> SwarmFrame:
         """All UAVs of `scene` at `frame`; with images=False the images array is empty [K, N, 0, 0, 3],

@@ -11,7 +11,7 @@ import numpy as np
 from mcop_edge.runtime import geometry as G
 
 from .descriptor import label_map_from, parse_grid, read_descriptor, descriptor_path
-from .frame import SwarmFrame, SwarmPoses, swarm_frame
+from .frame import FrameIndex, SwarmFrame, SwarmPoses, swarm_frame
 from .occ3d import label_file, labels_grid, read_labels, swarm_mask
 from .reader import SPLITS, DatasetError
 
@@ -46,7 +46,7 @@ def read_image(path: Path, size: tuple[int, int]) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-class RealDataset:
+class RealDataset(FrameIndex):
     """Base of the real readers. A subclass sets `root`, `camera_names`, `uav_names`, the scene list
     `self._frames` {scene: frames} and `self._split` {scene: split}, and implements `poses`,
     `image_paths` and `label_dir`; then calls `_finish(split, default_voxel)`."""
@@ -77,13 +77,6 @@ class RealDataset:
     def scene_frames(self) -> dict[str, int]:
         return dict(self._frames)
 
-    def __len__(self) -> int:
-        return len(self.keys)
-
-    def __getitem__(self, i: int) -> SwarmFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"frame {i} out of range for {len(self)} frames")
-        return self.load(*self.keys[i])
 
     def _check_frame(self, scene: str, frame: int) -> None:
         if scene not in self._frames:
@@ -121,6 +114,10 @@ class RealDataset:
             labels["mask_lidar"] = np.stack([u["mask_lidar"] for u in per_uav])
         pixels = None
         if images:
+            if len({tuple(s) for s in poses.image_size.reshape(-1, 2).tolist()}) > 1:
+                raise DatasetError(f"{self.root}: the cameras of {scene} frame {frame} differ in size "
+                                   f"({sorted({tuple(s) for s in poses.image_size.reshape(-1, 2).tolist()})}); "
+                                   "a swarm frame needs one image size")
             paths = self.image_paths(scene, frame)
             pixels = np.stack([np.stack([read_image(p, tuple(poses.image_size[k, c])) for c, p in enumerate(row)])
                                for k, row in enumerate(paths)])

@@ -20,11 +20,9 @@ from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.grid import EgoGrid
 from mcop_edge.runtime.images import fit_to_model
 
-from .frame import SwarmFrame
+from .frame import FrameIndex, SwarmFrame
 from .reader import DatasetError
 from .resample import resample_labels
-
-SOURCES = ("synth", "nuscenes", "colmap")
 
 
 def detect_source(path: str | Path) -> str:
@@ -119,7 +117,7 @@ def _fitted_intrinsics(K: np.ndarray, size: tuple[int, int], to: tuple[int, int]
     return fit_to_model(probe, K, to)[1]
 
 
-class FittedDataset:
+class FittedDataset(FrameIndex):
     """A reader whose frames come fitted to a model (`ModelInput.fit`); the rest passes through."""
 
     def __init__(self, ds, fit: ModelInput) -> None:
@@ -128,13 +126,6 @@ class FittedDataset:
         self.uav_names = getattr(ds, "uav_names", None)  # the real readers' UAV folder names
         self.grid, self.image_size = fit.grid, fit.image_size
 
-    def __len__(self) -> int:
-        return len(self.ds)
-
-    def __getitem__(self, i: int) -> SwarmFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"frame {i} out of range for {len(self)} frames")
-        return self.load(*self.keys[i])
 
     def load(self, scene: str, frame: int, images: bool = True) -> SwarmFrame:
         return self.fitting.fit(self.ds.load(scene, frame, images))

@@ -88,6 +88,15 @@ class WorldVoxels:
         return mat
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _next_to(mask, i, j, k):
+    """True when a 6-neighbour of voxel (i, j, k) is set in `mask` [nx, ny, nz]."""
+    nx, ny, nz = mask.shape
+    return ((i > 0 and mask[i - 1, j, k]) or (i < nx - 1 and mask[i + 1, j, k])
+            or (j > 0 and mask[i, j - 1, k]) or (j < ny - 1 and mask[i, j + 1, k])
+            or (k > 0 and mask[i, j, k - 1]) or (k < nz - 1 and mask[i, j, k + 1]))
+
+
 @njit(cache=True, nogil=True)
 def _grow(mask, into):
     """mask | (6-neighbours of mask that `into` allows), a new array."""
@@ -96,11 +105,7 @@ def _grow(mask, into):
     for i in range(nx):
         for j in range(ny):
             for k in range(nz):
-                if mask[i, j, k] or not into[i, j, k]:
-                    continue
-                if ((i > 0 and mask[i - 1, j, k]) or (i < nx - 1 and mask[i + 1, j, k])
-                        or (j > 0 and mask[i, j - 1, k]) or (j < ny - 1 and mask[i, j + 1, k])
-                        or (k > 0 and mask[i, j, k - 1]) or (k < nz - 1 and mask[i, j, k + 1])):
+                if not mask[i, j, k] and into[i, j, k] and _next_to(mask, i, j, k):
                     out[i, j, k] = True
     return out
 
@@ -125,11 +130,7 @@ def _flood(free):
                     j = b if sweep == 0 else ny - 1 - b
                     for c in range(nz):
                         k = c if sweep == 0 else nz - 1 - c
-                        if out[i, j, k] or not free[i, j, k]:
-                            continue
-                        if ((i > 0 and out[i - 1, j, k]) or (i < nx - 1 and out[i + 1, j, k])
-                                or (j > 0 and out[i, j - 1, k]) or (j < ny - 1 and out[i, j + 1, k])
-                                or (k > 0 and out[i, j, k - 1]) or (k < nz - 1 and out[i, j, k + 1])):
+                        if not out[i, j, k] and free[i, j, k] and _next_to(out, i, j, k):
                             out[i, j, k] = True
                             changed = True
     return out
