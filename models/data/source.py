@@ -4,7 +4,9 @@ grid. Every reader has the same surface:
 
 - `root`, `split`, `grid` (the grid of its label files), `camera_names`;
 - `keys`: (scene, frame) pairs of the split, in order; `len(ds)`, `ds[i]`;
-- `load(scene, frame, images=True) -> SwarmFrame`, `split_of(scene)`, `scene_frames() -> {scene: frames}`;
+- `load(scene, frame, images=True) -> SwarmFrame`, `poses(scene, frame) -> SwarmPoses` (cameras and
+  poses only), `split_of(scene)`, `scene_frames() -> {scene: frames}`; the real readers add
+  `uav_names`, `image_paths(scene, frame)` and `boxes(scene, frame)` (annotated objects);
 - `label_dir(scene, frame)`: where an Occ3D-style label folder of that frame lives, relative to the
   labels root (`<scene>/<sample token>` for nuScenes, `<scene>/frame_NNNN` for COLMAP).
 """
