@@ -105,13 +105,14 @@ LABEL_MAP = {"0": "others", "11": "ground", "15": "building", "16": "vegetation"
              "17": "free"}
 
 
-def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], channel: str = "UAV_{}",
-                   version: str = "v1.0-trainval", labels: bool = True, source_ids: bool = True,
-                   image_size: tuple[int, int] | None = None, boxes: bool = False,
+def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], channel: str = "UAV_{n}",
+                   uav_name: str = "UAV_{n}", version: str = "v1.0-trainval", labels: bool = True,
+                   source_ids: bool = True, image_size: tuple[int, int] | None = None, boxes: bool = False,
                    mask_swarm: bool = False) -> Path:
-    """A nuScenes-format copy of one synthetic scene: one sample per frame, one camera per UAV on
-    `channel`.format(k + 1), the UAV body in ego_pose and the camera mount in calibrated_sensor;
-    with `labels`, Occ3D-style gts/<scene>/<sample token>/<UAV>/labels.npz (source class ids). With
+    """A nuScenes-format copy of one synthetic scene: one sample per frame, each camera of UAV k on
+    `channel`.format(n=k + 1, k=k, cam=NAME in capitals) (UAV3D: "CAMERA_{cam}_id_{k}"), the UAV body
+    in ego_pose and the camera mount in calibrated_sensor; with `labels`, Occ3D-style
+    gts/<scene>/<sample token>/<uav_name>/labels.npz (source class ids). With
     `image_size` (W, H) the images are resized to it and the intrinsics scaled (pixel centres at integers).
     With `boxes`, every vehicle of the town at every frame is a sample_annotation (two boxes for a car:
     its body and its cabin, as the generator paints them), with instance and category tables."""
@@ -122,8 +123,11 @@ def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], ch
                           "location": "town"})
     scene_token = f"scene-{scene}"
     sample_tokens = [f"{scene}-s{f:03d}" for f in range(frames)]
+    cam_names = [c["name"] for c in _meta(bench, scene, 0, uavs[0])["cameras"]]
     for k in uavs:
-        tables["sensor"].append({"token": f"sensor{k}", "channel": channel.format(k + 1), "modality": "camera"})
+        for cam in cam_names:
+            tables["sensor"].append({"token": f"sensor{k}-{cam}", "channel": channel.format(n=k + 1, k=k, cam=cam.upper()),
+                                     "modality": "camera"})
     if boxes:
         tables.update(sample_annotation=[], instance=[], category=[{"token": "cat-car", "name": "vehicle.car"},
                                                                     {"token": "cat-ped", "name": "human.adult"}])
@@ -147,38 +151,38 @@ def write_nuscenes(bench: Path, scene: str, out: Path, uavs: tuple[int, ...], ch
                                  "next": sample_tokens[f + 1] if f + 1 < frames else ""})
         for k in uavs:
             meta = _meta(bench, scene, f, k)
-            cam = meta["cameras"][0]
-            ch = channel.format(k + 1)
             w_b = body_pose(meta)
-            b_c = np.linalg.inv(w_b) @ world_from_cam(meta)
-            cs, ep, sd = f"{token}-cs{k}", f"{token}-ep{k}", f"{token}-sd{k}"
-            K, (W, H) = np.array(cam["intrinsics"]), (cam["width"], cam["height"])
-            src = bench / "scenes" / scene / f"frame_{f:03d}" / f"uav_{k}" / cam["image"]
-            data = src.read_bytes()
-            if image_size is not None:
-                sx, sy = image_size[0] / W, image_size[1] / H
-                K = np.array([[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5], [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5],
-                              [0, 0, 1]])
-                img = cv2.resize(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), image_size)
-                data = cv2.imencode(".jpg", img)[1].tobytes()
-                W, H = image_size
-            tables["calibrated_sensor"].append({"token": cs, "sensor_token": f"sensor{k}",
-                                                "translation": b_c[:3, 3].tolist(), "rotation": quaternion(b_c[:3, :3]),
-                                                "camera_intrinsic": K.tolist()})
+            ep = f"{token}-ep{k}"
             tables["ego_pose"].append({"token": ep, "timestamp": stamp, "rotation": quaternion(w_b[:3, :3]),
                                        "translation": w_b[:3, 3].tolist()})
-            filename = f"samples/{ch}/{token}__{ch}.jpg"
-            (out / filename).parent.mkdir(parents=True, exist_ok=True)
-            (out / filename).write_bytes(data)
-            tables["sample_data"].append({"token": sd, "sample_token": token, "ego_pose_token": ep,
-                                          "calibrated_sensor_token": cs, "timestamp": stamp, "fileformat": "jpg",
-                                          "is_key_frame": True, "height": H, "width": W,
-                                          "filename": filename, "prev": "", "next": ""})
+            for c, cam in enumerate(meta["cameras"]):
+                ch = channel.format(n=k + 1, k=k, cam=cam["name"].upper())
+                b_c = np.linalg.inv(w_b) @ world_from_cam(meta, c)
+                cs, sd = f"{token}-cs{k}-{c}", f"{token}-sd{k}-{c}"
+                K, (W, H) = np.array(cam["intrinsics"]), (cam["width"], cam["height"])
+                data = (bench / "scenes" / scene / f"frame_{f:03d}" / f"uav_{k}" / cam["image"]).read_bytes()
+                if image_size is not None:
+                    sx, sy = image_size[0] / W, image_size[1] / H
+                    K = np.array([[K[0, 0] * sx, 0, (K[0, 2] + 0.5) * sx - 0.5],
+                                  [0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5], [0, 0, 1]])
+                    img = cv2.resize(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), image_size)
+                    data = cv2.imencode(".jpg", img)[1].tobytes()
+                    W, H = image_size
+                tables["calibrated_sensor"].append({"token": cs, "sensor_token": f"sensor{k}-{cam['name']}",
+                                                    "translation": b_c[:3, 3].tolist(),
+                                                    "rotation": quaternion(b_c[:3, :3]), "camera_intrinsic": K.tolist()})
+                filename = f"samples/{ch}/{token}__{ch}.jpg"
+                (out / filename).parent.mkdir(parents=True, exist_ok=True)
+                (out / filename).write_bytes(data)
+                tables["sample_data"].append({"token": sd, "sample_token": token, "ego_pose_token": ep,
+                                              "calibrated_sensor_token": cs, "timestamp": stamp, "fileformat": "jpg",
+                                              "is_key_frame": True, "height": H, "width": W,
+                                              "filename": filename, "prev": "", "next": ""})
             if labels:
                 with np.load(bench / "scenes" / scene / f"frame_{f:03d}" / f"uav_{k}" / "labels.npz") as z:
                     sem = z["semantics"]
                     lut = np.array([SOURCE_IDS[c] for c in range(7)], np.uint8)
-                    gdir = out / "gts" / scene / token / ch
+                    gdir = out / "gts" / scene / token / uav_name.format(n=k + 1, k=k)
                     gdir.mkdir(parents=True, exist_ok=True)
                     extra = {"mask_swarm": z["mask_swarm"]} if mask_swarm else {}
                     np.savez_compressed(gdir / "labels.npz", semantics=lut[sem] if source_ids else sem,

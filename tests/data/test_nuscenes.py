@@ -186,3 +186,36 @@ def test_the_demo_plays_a_nuscenes_swarm_through_real_daemons(nus, tmp_path):
                          str(tmp_path / "graphs.json"), "--quiet"], capture_output=True, text=True, timeout=600)
     graphs = json.loads((tmp_path / "graphs.json").read_text())
     assert abs(graphs["single_in_mask_camera"]["miou"] * 100 - result["miou_alone_in_mask_camera"]) < 0.5, r2.stderr
+
+
+@pytest.fixture(scope="module")
+def five_bench(tmp_path_factory):
+    """2 scenes × 1 frame of the five-camera rig, 5 UAVs: UAV3D's shape."""
+    from mcop_edge.models.data.synth.generate import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("five") / "bench"
+    return generate(SynthConfig(out=str(out), rig="five", scenes=2, frames=1, seed=5, workers=1), progress=False)
+
+
+def test_a_uav3d_set_groups_five_cameras_per_uav_and_its_test_tables_are_the_test_split(five_bench, tmp_path):
+    bench, out = Path(five_bench["out"]), tmp_path / "uav3d"
+    for scene, version in (("scene_0000", "v1.0-trainval"), ("scene_0001", "v1.0-test")):
+        write_nuscenes(bench, scene, out, tuple(range(5)), channel="CAMERA_{cam}_id_{k}", uav_name="uav_{k}",
+                       version=version, source_ids=False, image_size=(800, 450))
+    (out / "gts" / "grid.json").write_text(json.dumps(TINY_GRID))
+    ds = open_dataset(out)  # no descriptor: UAV3D's 25 channels, both table folders
+    assert ds.layout is LAYOUTS["uav3d"] and ds.camera_names == ("front", "left", "back", "right", "bottom")
+    assert [ds.split_of(s) for s in ("scene_0000", "scene_0001")] == ["train", "test"]
+    assert open_dataset(out, "test").keys == [("scene_0001", 0)]
+    truth = SynthDataset(bench)
+    fitted = open_dataset(out, fit=ModelInput((256, 144), ds.grid))
+    for scene in ("scene_0000", "scene_0001"):
+        f, g, h = ds.load(scene, 0), truth.load(scene, 0), fitted.load(scene, 0)
+        assert f.images.shape == (5, 5, 450, 800, 3) and f.image_size.tolist() == [[[800, 450]] * 5] * 5
+        for key in ("cam_from_ego", "world_from_ego", "altitude"):
+            np.testing.assert_allclose(getattr(f, key), getattr(g, key), atol=1e-9, err_msg=key)
+        # 256 × 144 → 800 × 450 → fitted back: the benchmark's own calibration
+        np.testing.assert_allclose(h.intrinsics, g.intrinsics, atol=1e-9)
+        np.testing.assert_allclose(h.ego_to_pixel, g.ego_to_pixel, atol=1e-7)
+        assert h.images.shape == (5, 5, 144, 256, 3) and np.abs(h.images.astype(int) - g.images).mean() < 6
+        assert np.array_equal(f.semantics, g.semantics)
