@@ -104,5 +104,5 @@ def test_interrupted_run_leaves_nothing_partial(tmp_path, workers):
     # generous: a cold numba cache compiles the label kernels after the first image, and a compile
     # cannot be interrupted (minutes on a busy 2-core machine)
     _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130 and "interrupted" in err
+    assert proc.returncode == 130 and "interrupted" in err, err[-3000:]  # the traceback, if any
     assert listing(tmp_path) == []
