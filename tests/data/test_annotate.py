@@ -4,6 +4,7 @@ format; meshes are sampled and their interiors filled; a run resumes; a COLMAP s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -131,6 +132,20 @@ def test_a_closed_mesh_is_sampled_and_its_inside_filled(tmp_path):
         mat = holed.dense(np.array([-10.0, -10.0, -1.0]), (30, 30, 14))
         assert mat[12, 13, 5] == 0
         assert fill_enclosed(mat, close) == filled
+
+
+def test_large_images_are_cast_smaller_and_huge_scenes_refused(val_bench, surface_cloud, tmp_path):
+    from mcop_edge.models.data.annotate.annotate import GRID_PRESETS, AnnotateConfig, AnnotateError, annotate
+
+    cfg = AnnotateConfig(data=val_bench["out"], cloud=str(surface_cloud[0]), out=str(tmp_path / "gts"),
+                         grid=GRID_PRESETS["tiny"], world_res=0.5, scenes=("scene_0008",), max_image_width=128)
+    annotate(cfg, progress=False)  # depth cast at 128 × 64 instead of 256 × 128, K scaled
+    truth = SynthDataset(val_bench["out"]).load("scene_0008", 0, images=False)
+    with np.load(tmp_path / "gts" / "scene_0008" / "frame_000" / "uav_0" / "labels.npz") as z:
+        agree = (z["mask_camera"] == truth.mask_camera[0]).mean()
+    assert 0.97 < agree < 1.0  # coarser depth: nearly, not exactly, the same visibility
+    with pytest.raises(AnnotateError, match=r"scene scene_0008 spans .* world voxels of 0.5 m, more than 1,000"):
+        annotate(dataclasses.replace(cfg, out=str(tmp_path / "gts2"), max_box_voxels=1000), progress=False)
 
 
 def test_bad_clouds_get_an_error_naming_the_file(val_bench, tmp_path):

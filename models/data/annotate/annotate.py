@@ -67,6 +67,7 @@ class AnnotateConfig:
     max_image_width: int = 1600  # depth is cast at most this wide (K scaled); 5472-px images need not be
     chunk: int = 1_000_000  # points per chunk read from the cloud
     overwrite: bool = False  # redo scenes already marked done with other settings
+    max_box_voxels: int = 1_000_000_000  # a scene's dense volume (1 byte per voxel, 3 more while filling)
 
     @property
     def res(self) -> float:
@@ -193,7 +194,7 @@ def annotate(cfg: AnnotateConfig, progress: bool = True) -> dict:
                 and not cfg.overwrite:
             raise AnnotateError(f"{out} holds labels on another grid ({old.get('shape')} of {old.get('voxel_size')} "
                                 "m); choose another --out or pass --overwrite")
-    done, skipped = [], []
+    skipped = []
     for s in todo:
         marker = out / MARKERS / f"{s}.json"
         if marker.is_file():
@@ -223,6 +224,10 @@ def annotate(cfg: AnnotateConfig, progress: bool = True) -> dict:
     filled = 0
     for scene, frames in todo.items():
         lower, shape = scene_box(ds, scene, frames, cfg.grid, cfg.res)
+        if np.prod(shape, dtype=np.int64) > cfg.max_box_voxels:
+            raise AnnotateError(f"scene {scene} spans {' × '.join(f'{n * cfg.res:.0f}' for n in shape)} m: "
+                                f"{np.prod(shape, dtype=np.int64):,} world voxels of {cfg.res} m, more than "
+                                f"{cfg.max_box_voxels:,}; use a coarser --world-res, or split the scene")
         mat = vox.dense(lower, shape)
         if cfg.fill:
             filled += fill_enclosed(mat, cfg.close_holes)
