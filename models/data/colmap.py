@@ -132,7 +132,8 @@ class ColmapDataset(RealDataset):
                 "frames": frames, "split": split, "cameras": cameras, "by_name": by_name}
 
     def _flights(self, e: dict, by_name: dict) -> dict[str, list[str]]:
-        """uav → its image names, sorted; from prefixes, or the first folder of each name."""
+        """uav → its image names, sorted; from prefixes (the UAVs in the descriptor's order), or the first
+        folder of each name (the UAVs sorted)."""
         spec = e.get("flights")
         out: dict[str, list[str]] = {}
         if spec is None:
@@ -148,7 +149,7 @@ class ColmapDataset(RealDataset):
                 out[uav] = [n for n in by_name if n.startswith(prefix)]
                 if not out[uav]:
                     raise DatasetError(f"{self.where}: no image name starts with {prefix!r} (flight {uav})")
-        return {uav: sorted(names) for uav, names in sorted(out.items())}
+        return {uav: sorted(names) for uav, names in (out.items() if spec is not None else sorted(out.items()))}
 
     def _listed_frames(self, spec, flights: dict, by_name: dict) -> list[tuple[str, ...]]:
         rows = read_json(self.root / spec, "frame list") if isinstance(spec, str) else spec

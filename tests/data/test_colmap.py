@@ -77,12 +77,12 @@ def test_the_three_files_read_the_same_in_text_and_binary(tiny_bench, tmp_path):
 
 
 def test_frames_from_a_list_and_ground_from_the_points(model):
-    listed = descriptor(frames=[["uav_1/frame_001.jpg", "uav_0/frame_001.jpg"]], flights={"a": "uav_1/", "b": "uav_0/"},
+    listed = descriptor(frames=[["uav_1/frame_001.jpg", "uav_0/frame_001.jpg"]], flights={"b": "uav_1/", "a": "uav_0/"},
                         ground_z="auto")
     del listed["timestamps"]
     (model / "listed.json").write_text(json.dumps(listed))
     ds = open_dataset(model / "listed.json")
-    assert ds.scene_frames() == {"town": 1} and ds.uav_names == ("a", "b")
+    assert ds.scene_frames() == {"town": 1} and ds.uav_names == ("b", "a")  # the descriptor's order
     assert ds.image_paths("town", 0) == [[model / "images/uav_1/frame_001.jpg"], [model / "images/uav_0/frame_001.jpg"]]
     assert ds.ground_z == pytest.approx(np.percentile(POINTS[:, 2], 2))
 
