@@ -202,6 +202,8 @@ def cmd_annotate(args: argparse.Namespace) -> int:
         summary = ann.annotate(cfg, progress=not args.quiet)
     except (DatasetError, CloudError, ann.AnnotateError) as e:
         raise CliError(str(e)) from None
+    except OSError as e:  # a label folder that cannot be written, a disk that fills up
+        raise CliError(f"{e.filename or cfg.out or args.data}: {e.strerror or e}") from None
     done, skipped = summary["scenes_done"], summary["scenes_skipped"]
     line = f"labelled {summary['uav_frames']} UAV-frames of {len(done)} scene{'s' if len(done) != 1 else ''} " \
            f"into {summary['out']}"

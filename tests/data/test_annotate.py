@@ -158,6 +158,14 @@ def test_bad_clouds_get_an_error_naming_the_file(val_bench, tmp_path):
             cloud.write_bytes(b"LASF")
         r = run("annotate", val_bench["out"], "--cloud", str(cloud), "--out", str(tmp_path / "o"), "--quiet")
         assert r.returncode == 2 and message in r.stderr and str(cloud) in r.stderr, r.stderr
+    far = write_ply(tmp_path / "far.ply", np.array([[0.0, 0.0, 0.0], [1e7, 0.0, 0.0]]), np.array([1, 1]))
+    r = run("annotate", val_bench["out"], "--cloud", str(far), "--out", str(tmp_path / "o"), "--quiet")
+    assert r.returncode == 2 and "far.ply: a point lies" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    (tmp_path / "ro").mkdir()
+    (tmp_path / "ro" / "gts").write_text("a file where the label folder should be")
+    one = write_ply(tmp_path / "one.ply", np.array([[0.0, 0.0, 0.0]]), np.array([1]))
+    r = run("annotate", val_bench["out"], "--cloud", str(one), "--out", str(tmp_path / "ro" / "gts" / "x"), "--quiet")
+    assert r.returncode == 2 and "Not a directory" in r.stderr and "Traceback" not in r.stderr, r.stderr
     np.savez(tmp_path / "wrong.npz", xyz=np.zeros((3, 3)))
     r = run("annotate", val_bench["out"], "--cloud", str(tmp_path / "wrong.npz"), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "needs arrays 'points'" in r.stderr

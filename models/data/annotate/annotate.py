@@ -167,7 +167,11 @@ def voxelize_cloud(cfg: AnnotateConfig, progress: bool) -> tuple[WorldVoxels, fl
     for xyz, labels in C.chunks(cfg.cloud, cfg.chunk, spacing=cfg.res / 2, label_field=cfg.label_field):
         if labels.size and (labels.min() < 0 or labels.max() > 254):
             raise C.CloudError(f"{cfg.cloud}: labels must be class ids 0..254, got {labels.min()}..{labels.max()}")
-        vox.add(xyz, label_map.apply(labels, Path(cfg.cloud)).astype(np.int64))
+        mapped = label_map.apply(labels, Path(cfg.cloud)).astype(np.int64)
+        try:
+            vox.add(xyz, mapped)
+        except ValueError as e:  # a point too far from the origin for this voxel size
+            raise C.CloudError(f"{cfg.cloud}: {e}") from None
         bar.update(len(labels))
     bar.close()
     return vox, time.perf_counter() - start
