@@ -55,6 +55,26 @@ def _check_size(size: tuple[int, int], max_pixels: int, aspect: float | None) ->
                          f"be within {100 * (ASPECT_TOLERANCE - 1):.0f} % of it")
 
 
+def _cover(size: tuple[int, int], to: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(resized W, resized H, crop x0, crop y0) that cover `to` (W, H) from an image of `size`."""
+    (w, h), (W, H) = size, to
+    s = max(W / w, H / h)
+    nw, nh = max(W, int(round(w * s))), max(H, int(round(h * s)))
+    return nw, nh, (nw - W) // 2, (nh - H) // 2
+
+
+def fitted_intrinsics(K: np.ndarray, size: tuple[int, int], to: tuple[int, int]) -> np.ndarray:
+    """The intrinsics `fit_to_model` gives an image of `size` (W, H) fitted to `to`, without the image."""
+    (w, h), (W, H) = size, to
+    if np.isclose(max(W / w, H / h), 1.0) and (w, h) == (W, H):
+        return np.asarray(K, dtype=np.float64)
+    nw, nh, x0, y0 = _cover(size, to)
+    sx, sy = nw / w, nh / h
+    K = np.array(K, dtype=np.float64)
+    return np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5 - x0],
+                     [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5 - y0], [0.0, 0.0, 1.0]])
+
+
 def fit_to_model(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Resize (to cover) and centre-crop `image` [H, W, 3] to `size` (W, H); returns the image and
     the intrinsics K [3, 3] of the result."""
@@ -65,16 +85,11 @@ def fit_to_model(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tup
         raise ImageError(f"a {w}×{h} image would be resized to {w * s:.0f}×{h * s:.0f} to cover the model's {W}×{H}; "
                          "its aspect ratio is too far from the model's")
     if not np.isclose(s, 1.0) or (w, h) != (W, H):
-        nw, nh = max(W, int(round(w * s))), max(H, int(round(h * s)))
-        sx, sy = nw / w, nh / h
+        nw, nh, x0, y0 = _cover((w, h), size)
         interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
         image = cv2.resize(image, (nw, nh), interpolation=interp) if (nw, nh) != (w, h) else image
-        x0, y0 = (nw - W) // 2, (nh - H) // 2
         image = image[y0:y0 + H, x0:x0 + W]
-        K = np.array(K, dtype=np.float64)
-        K = np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5 - x0],
-                      [0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5 - y0], [0.0, 0.0, 1.0]])
-    return np.ascontiguousarray(image), np.asarray(K, dtype=np.float64)
+    return np.ascontiguousarray(image), fitted_intrinsics(K, (w, h), size)
 
 
 def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.grid import EgoGrid
-from mcop_edge.runtime.images import fit_to_model
+from mcop_edge.runtime.images import fit_to_model, fitted_intrinsics
 
 from .frame import FrameIndex, SwarmFrame
 from .reader import DatasetError
@@ -96,7 +96,7 @@ class ModelInput:
                 if f.images.shape[2]:
                     images[k, c], intr[k, c] = fit_to_model(f.images[k, c], f.intrinsics[k, c], self.image_size)
                 else:
-                    intr[k, c] = _fitted_intrinsics(f.intrinsics[k, c], tuple(f.image_size[k, c]), self.image_size)
+                    intr[k, c] = fitted_intrinsics(f.intrinsics[k, c], tuple(f.image_size[k, c]), self.image_size)
         e2p = np.stack([np.stack([G.ego_to_pixel(intr[k, c], f.cam_from_ego[k, c]) for c in range(N)])
                         for k in range(K_)])
         labels = {}
@@ -111,12 +111,6 @@ class ModelInput:
         size = np.broadcast_to(np.array([W, H], np.int64), (K_, N, 2)).copy()
         return replace(f, grid=self.grid, images=images, image_size=size, intrinsics=intr, ego_to_pixel=e2p,
                        **labels)
-
-
-def _fitted_intrinsics(K: np.ndarray, size: tuple[int, int], to: tuple[int, int]) -> np.ndarray:
-    """The intrinsics `fit_to_model` gives an image of `size` fitted to `to`, without the image."""
-    probe = np.zeros((size[1], size[0], 1), np.uint8)
-    return fit_to_model(probe, K, to)[1]
 
 
 class FittedDataset(FrameIndex):
