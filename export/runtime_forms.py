@@ -68,9 +68,11 @@ class FastVoxelImageAttention(nn.Module):
         self.output_proj = copy.deepcopy(ref.output_proj)
 
     def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
-                feats: list[torch.Tensor], scale: torch.Tensor) -> torch.Tensor:
+                feats: list[torch.Tensor], scale: torch.Tensor,
+                anchors_weight: torch.Tensor | None = None) -> torch.Tensor:
         """query [1, Q, C]; anchors_uv [1, N, Q, A, 2]; anchors_valid [1, N, Q, A]; feats: per level
-        [N, C, h, w]; `scale` is folded into the grid weights at construction. Returns [1, Q, C]."""
+        [N, C, h, w]; `scale` is folded into the grid weights at construction; anchors_weight
+        [1, N, Q, A] or None as in the reference. Returns [1, Q, C]."""
         C, H, L, A, P = self.C, self.H, self.L, self.A, self.P
         N, Q = anchors_uv.shape[1], query.shape[1]
         c = C // H
@@ -95,7 +97,11 @@ class FastVoxelImageAttention(nn.Module):
         weights = weights.view(-1, H, L, A * P).permute(2, 1, 0, 3)  # [L, H, Qv + 1, A·P]
         sampled = F.grid_sample(value, grid, mode="bilinear", padding_mode="zeros",
                                 align_corners=False)  # [N·L·H, c, Qv + 1, A·P]
-        sampled = sampled.view(N, L * H, c, -1, A * P) * weights.reshape(1, L * H, 1, -1, A * P)
+        weights = weights.reshape(1, L * H, 1, -1, A * P)
+        if anchors_weight is not None:  # per (camera, query, anchor), repeated over the points
+            w = anchors_weight[0].index_select(1, torch.cat([index, spare]))  # [N, Qv + 1, A]
+            weights = weights * w[:, None, None, :, :, None].expand(-1, -1, -1, -1, -1, P).reshape(N, 1, 1, -1, A * P)
+        sampled = sampled.view(N, L * H, c, -1, A * P) * weights
         out = sampled.sum(-1).view(N, L, C, -1).sum(1)  # [N, C, Qv + 1]: channels (head, c)
         if N > 1:  # the mean over the cameras that see the query
             out = (out.sum(0) / seen.any(-1).sum(0).clamp(min=1)[None]).t()  # [Qv + 1, C]

@@ -30,8 +30,12 @@ def config_to_dict(cfg: MCOPConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# what a field added since a checkpoint was written means there: the behaviour before the field
+LEGACY_DEFAULTS = {"depth_bins": 0, "image_classes": False}
+
+
 def config_from_dict(d: dict) -> MCOPConfig:
-    d = dict(d)
+    d = {**LEGACY_DEFAULTS, **d}
     g = d.pop("output_grid")
     dmpg = d.pop("dmpg")
     tuples = {f.name for f in dataclasses.fields(MCOPConfig) if str(f.type).startswith("tuple")}

@@ -20,7 +20,9 @@ from mcop_edge.runtime import geometry as G
 
 from .checkpoint import config_from_dict, read_checkpoint, save_checkpoint
 from .data.augment import AugmentConfig, augment_camera
+from .data.image_targets import feature_cells, first_hit
 from .data.source import ModelInput, open_dataset
+from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.config import network_config
 from .network.dmpg import DMPGConfig
 from .network.losses import LossConfig, class_weights, mcop_loss
@@ -38,6 +40,10 @@ class TrainConfig:
     aar_straight_through: bool = True  # task-loss gradient through AAR's valid mask (docs/MODEL.md)
     threshold: float = 0.8  # DMPG ξ
     select: str = "dmpg"  # what peers send in training: "dmpg" (request ∩ support) or "full" (every cell)
+    depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
+    image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
+    lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
+    amp: bool = False  # bfloat16 autocast in the forward (CPU with AMX, or CUDA); the losses stay float32
     wire: bool = True  # transmissions go through the wire's rounding, trimming and losses (network/wire.py)
     wire_int8_share: float = WireConfig.int8_share
     wire_trim_share: float = WireConfig.trim_share
@@ -72,13 +78,16 @@ def supervised_counts(ds, collab: bool, frames: int = 100) -> list[int]:
 
 class SwarmTorchDataset(Dataset):
     """Frames of any dataset source, fitted to the model, as tensors; augmented per camera with the
-    calibration kept consistent."""
+    calibration kept consistent. With `depth_max`, also each camera's first-hit depth and class
+    [K, N, h, w] on the stride-8 cells (image_targets.py), from the augmented calibration."""
 
-    def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int, fit: ModelInput) -> None:
+    def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int, fit: ModelInput,
+                 depth_max: float | None = None) -> None:
         self.ds = open_dataset(root, split=split, fit=fit)
         if len(self.ds) == 0:
             raise ValueError(f"{root} has no {split} frames")
         self.augment, self.seed, self.epoch = augment, seed, 0
+        self.depth_max = depth_max
 
     def __len__(self) -> int:
         return len(self.ds)
@@ -92,23 +101,32 @@ class SwarmTorchDataset(Dataset):
                 for c in range(f.num_cameras):
                     images[k, c], K = augment_camera(images[k, c], f.intrinsics[k, c], rng, self.augment)
                     e2p[k, c] = G.ego_to_pixel(K, f.cam_from_ego[k, c])
-        return {"images": torch.from_numpy(images), "ego_to_pixel": torch.from_numpy(e2p).float(),
+        item = {"images": torch.from_numpy(images), "ego_to_pixel": torch.from_numpy(e2p).float(),
                 "world_from_ego": torch.from_numpy(f.world_from_ego).float(),
                 "altitude": torch.from_numpy(f.altitude.astype(np.float32)),
                 "semantics": torch.from_numpy(f.semantics), "mask_camera": torch.from_numpy(f.mask_camera),
                 "mask_swarm": torch.from_numpy(f.mask_swarm)}
+        if self.depth_max is not None:
+            H, W = images.shape[2:4]
+            cells = feature_cells((W, H), FIRST_LEVEL_STRIDE)
+            hits = [[first_hit(f.semantics[k], f.grid, e2p[k, c], cells, FIRST_LEVEL_STRIDE, self.depth_max)
+                     for c in range(f.num_cameras)] for k in range(f.num_uavs)]
+            item["depth"] = torch.from_numpy(np.asarray([[d for d, _ in row] for row in hits], np.float32))  # inf: none
+            item["image_class"] = torch.from_numpy(np.asarray([[c for _, c in row] for row in hits], np.uint8))
+        return item
 
 
 def build_model(cfg: TrainConfig) -> MCOP:
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
-                         aar_straight_through=cfg.aar_straight_through)
+                         aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
+                         image_classes=cfg.image_classes)
     return MCOP(net)
 
 
 # TrainConfig fields a resumed run must share with the run it continues (the schedule and batch order
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
-RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "wire", "wire_int8_share",
-                "wire_trim_share", "wire_drop_share")
+RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "amp", "wire",
+                "wire_int8_share", "wire_trim_share", "wire_drop_share")
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
@@ -132,13 +150,18 @@ def wire_config(cfg: TrainConfig) -> WireConfig | None:
 
 
 def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossConfig,
-               wire: WireConfig | None = None) -> dict[str, torch.Tensor]:
-    """Loss of one batch; `net` is the MCOP model or its DistributedDataParallel wrapper."""
-    out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab, wire)
+               wire: WireConfig | None = None, amp: bool = False) -> dict[str, torch.Tensor]:
+    """Loss of one batch; `net` is the MCOP model or its DistributedDataParallel wrapper. With `amp`
+    the forward runs under bfloat16 autocast (the anchors' projection stays float32: safe.py) and
+    the losses in float32."""
+    device = batch["images"].device.type
+    with torch.autocast(device, dtype=torch.bfloat16, enabled=amp):
+        out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab, wire)
+    out = {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
     supervision = batch["mask_swarm"] if collab else batch["mask_camera"]
     downsample = getattr(net, "module", net).cfg.query_downsample
     return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], batch["mask_swarm"], downsample,
-                     loss_cfg)
+                     loss_cfg, batch.get("depth"), getattr(net, "module", net).cfg.depth_max, batch.get("image_class"))
 
 
 def cosine(steps: int):
@@ -158,7 +181,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
 
     model = build_model(cfg).to(device)
     data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed,
-                             ModelInput.of(model.cfg))
+                             ModelInput.of(model.cfg),
+                             model.cfg.depth_max if model.cfg.depth_bins or model.cfg.image_classes else None)
     sampler = DistributedSampler(data, seed=cfg.seed) if distributed else None
     generator = torch.Generator().manual_seed(cfg.seed)
     loader = DataLoader(data, batch_size=cfg.batch_frames, shuffle=sampler is None, sampler=sampler,
@@ -183,7 +207,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
         torch.set_rng_state(state["torch_rng"])
     weights = class_weights(supervised_counts(data.ds, cfg.collab))
-    loss_cfg = LossConfig(class_weight=weights)
+    loss_cfg = LossConfig(class_weight=weights, lovasz_weight=cfg.lovasz)
     wire = wire_config(cfg)
     from tqdm import tqdm
 
@@ -207,7 +231,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 if step >= total:
                     break
                 batch = {k: v.to(device) for k, v in batch.items()}
-                losses = train_step(net, batch, cfg.collab, loss_cfg, wire)
+                losses = train_step(net, batch, cfg.collab, loss_cfg, wire, cfg.amp)
                 opt.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)

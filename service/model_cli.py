@@ -34,6 +34,16 @@ def _share(text: str) -> float:
     return v
 
 
+def _weight(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not 0.0 <= v < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a weight of 0 or more, got {text!r}")
+    return v
+
+
 def _unit_float(text: str) -> float:
     try:
         v = float(text)
@@ -58,6 +68,9 @@ def _add_train(sub) -> None:
     p.add_argument("--aar-straight-through", type=_on_off, default=True, metavar="on|off",
                    help="on (default): the task loss also reaches AAR's occupancy logits through the valid "
                         "mask; off: they learn from their BCE alone (the forward is the same either way)")
+    p.add_argument("--depth-bins", type=non_negative_int, default=0, metavar="N",
+                   help="depth-aware image attention with N depth bins, supervised by the labels' first hit along "
+                        "each pixel's ray (docs/MODEL.md, \"Depth\"); 0 (default): off")
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
     p.add_argument("--select", default="dmpg", choices=["dmpg", "full"],
                    help="what peers send in training: dmpg (default) or full (every cell; the DMPG ablation)")
@@ -70,6 +83,14 @@ def _add_train(sub) -> None:
                    help="share trimmed to a byte budget drawn between an empty and the full blob (default 0.25)")
     p.add_argument("--wire-drop", type=_share, default=0.1, metavar="SHARE",
                    help="share of transmissions that never arrive (default 0.1)")
+    p.add_argument("--image-classes", type=_on_off, default=False, metavar="on|off",
+                   help="on: an auxiliary head learns each pixel's class from the labels (training only, not "
+                        "exported); off (default)")
+    p.add_argument("--lovasz", type=_weight, default=0.0, metavar="WEIGHT",
+                   help="add Lovász-softmax on the semantics with this weight (docs/MODEL.md); 0 (default): off")
+    p.add_argument("--amp", type=_on_off, default=False, metavar="on|off",
+                   help="bfloat16 autocast in the forward (1.4x faster steps on a CPU with AMX; the losses, the "
+                        "anchors' projection and the BEV warp stay float32); off (default)")
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
     p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
@@ -86,7 +107,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from mcop_edge.models.data.reader import DatasetError
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
-                         aar_straight_through=args.aar_straight_through, threshold=args.threshold,
+                         aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
+                         lovasz=args.lovasz, image_classes=args.image_classes,
+                         threshold=args.threshold,
                          select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,
                          wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,
                          lr=args.lr, batch_frames=args.batch_frames,

@@ -20,7 +20,8 @@ def source_pixels(geom: BevGeometry, src_from_dst_xy: torch.Tensor) -> torch.Ten
     xs = x0 + (torch.arange(X, dtype=dtype, device=device) + 0.5) * dx
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
     c = torch.stack([xx, yy], -1).view(1, Y * X, 2)  # receiver ego (x, y)
-    p = c @ src_from_dst_xy[:, :2, :2].transpose(1, 2) + src_from_dst_xy[:, None, :2, 2]  # [B, Y·X, 2]
+    with torch.autocast(device.type, enabled=False):  # metres to a cell's fraction: never in bfloat16
+        p = c @ src_from_dst_xy[:, :2, :2].transpose(1, 2) + src_from_dst_xy[:, None, :2, 2]  # [B, Y·X, 2]
     col = (p[..., 0] - x0) / dx - 0.5
     row = (p[..., 1] - y0) / dy - 0.5
     return torch.stack([col, row], -1).view(-1, Y, X, 2)
@@ -34,9 +35,12 @@ def sampling_grid(geom: BevGeometry, src_from_dst_xy: torch.Tensor) -> torch.Ten
 
 
 def warp_features(src: torch.Tensor, geom: BevGeometry, src_from_dst_xy: torch.Tensor) -> torch.Tensor:
-    """src [B, C, Y, X] → the same features in the receiver's grid, bilinear, zeros outside."""
-    grid = sampling_grid(geom, src_from_dst_xy).to(src.dtype)
-    return F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    """src [B, C, Y, X] → the same features in the receiver's grid, bilinear, zeros outside (in
+    float32 when `src` is bfloat16 from autocast, so the sampling positions stay exact)."""
+    grid = sampling_grid(geom, src_from_dst_xy)
+    if src.dtype == torch.bfloat16:
+        src = src.float()
+    return F.grid_sample(src, grid.to(src.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 def warp_mask(src: torch.Tensor, geom: BevGeometry, src_from_dst_xy: torch.Tensor) -> torch.Tensor:

@@ -28,6 +28,11 @@ class MCOPConfig:
     voxel_points: int = 4  # Cross-Voxel Attention points per head and z-slice
     safe_layers: int = 2
     ffn_dims: int = 128
+    # depth-aware Voxel-Image Attention (depth.py): bins of camera z over [0, depth_max) m on the
+    # stride-8 map, plus "nothing in the grid"; 0 turns it off (checkpoints from before it load so)
+    depth_bins: int = 0
+    depth_max: float = 120.0
+    image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
     compress: str = "aar"  # aar | avg | conv | none
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)
     aar_threshold: float = 0.5  # θ on the auxiliary occupancy probability

@@ -1,5 +1,6 @@
-"""MCOP losses: focal loss on semantics inside the supervision mask, L1 on what is transmitted
-(λ), BCE on the auxiliary occupancy logit (AAR) and on the perception map (DMPG).
+"""MCOP losses: focal loss on semantics inside the supervision mask (optionally with Lovász-softmax
+for the rare classes), L1 on what is transmitted (λ), BCE on the auxiliary occupancy logit (AAR)
+and on the perception map (DMPG), cross-entropy of the depth head (depth.py) when there is one.
 
 The perception map's target is, per BEV pillar, the share of its *observable* voxels (those some
 UAV of the swarm sees, `mask_swarm`) that this UAV's cameras see (`mask_camera`). Voxels inside
@@ -19,6 +20,8 @@ import torch.nn.functional as F
 
 from mcop_edge.runtime.classes import FREE
 
+from .depth import depth_loss
+
 
 @dataclass(frozen=True)
 class LossConfig:
@@ -27,6 +30,9 @@ class LossConfig:
     occupancy_weight: float = 1.0  # auxiliary occupancy BCE
     perception_weight: float = 0.5  # DMPG perception BCE
     class_weight: tuple[float, ...] | None = None  # per class (see class_weights); None: all 1
+    depth_weight: float = 1.0  # cross-entropy of the depth head (depth.py), when the model has one
+    image_class_weight: float = 0.5  # cross-entropy of the image-plane class head (image_aux.py), if any
+    lovasz_weight: float = 0.0  # Lovász-softmax on the semantics inside the supervision mask; 0: off
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float,
@@ -39,6 +45,29 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, g
         loss = loss * class_weight[target]
     m = mask.to(loss.dtype)
     return (loss * m).sum() / m.sum().clamp(min=1.0)
+
+
+def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
+    """Gradient [P] of the Lovász extension of the Jaccard loss at ground truth sorted by descending
+    error (gt_sorted float 0/1 [P]): the Jaccard loss of each prefix minus that of the one before."""
+    gts = gt_sorted.sum()
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    return torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+
+
+def lovasz_softmax(probs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Lovász-softmax (Berman et al., CVPR 2018) over the classes present in `target`: probs
+    [P, classes] (softmax), target [P] long. Per class, the Lovász extension of 1 − IoU at the
+    errors |[target = c] − p_c|; for hard (0/1) probabilities it is exactly the mean of 1 − IoU."""
+    losses = []
+    for c in torch.unique(target).tolist():
+        fg = (target == c).to(probs.dtype)
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, order = errors.sort(descending=True)
+        losses.append(errors_sorted @ lovasz_grad(fg[order]))
+    return torch.stack(losses).mean() if losses else probs.sum() * 0.0
 
 
 def class_weights(counts: list[int] | torch.Tensor) -> tuple[float, ...]:
@@ -75,16 +104,25 @@ def observed_share(seen: torch.Tensor, observable: torch.Tensor, downsample: tup
 
 def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision: torch.Tensor,
               mask_camera: torch.Tensor, mask_swarm: torch.Tensor, downsample: tuple[int, int, int],
-              cfg: LossConfig) -> dict[str, torch.Tensor]:
+              cfg: LossConfig, depth: torch.Tensor | None = None, depth_max: float = 0.0,
+              image_class: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """out: MCOP.forward's dict for B frames × K UAVs; semantics uint8 [B, K, X, Y, Z]; supervision
     bool [B, K, X, Y, Z] (mask_swarm when collaborating, mask_camera alone); mask_camera and
-    mask_swarm [B, K, X, Y, Z] for the perception target. Returns the total and each term."""
+    mask_swarm [B, K, X, Y, Z] for the perception target; depth [B, K, N, h, w] camera z of each
+    stride-8 cell's first hit (inf: none) for a model with a depth head, image_class [B, K, N, h, w]
+    its class (FREE: none) for one with an image class head. Returns the total and each term."""
     logits = out["logits"].flatten(0, 1)  # [M, classes, Z, Y, X]
     sem = semantics.flatten(0, 1).long()
     target = sem.permute(0, 3, 2, 1)  # [M, Z, Y, X]
     mask = supervision.flatten(0, 1).permute(0, 3, 2, 1)
     weight = None if cfg.class_weight is None else torch.tensor(cfg.class_weight, device=logits.device)
     seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight)
+    if cfg.lovasz_weight:
+        picked = mask.flatten()
+        probs = logits.softmax(1).movedim(1, -1).reshape(-1, logits.shape[1])[picked]  # [P, classes]
+        lovasz = lovasz_softmax(probs, target.flatten()[picked])
+    else:
+        lovasz = None
     cameras = mask_camera.flatten(0, 1)
     occ_t, known = coarse_occupancy(sem, cameras | supervision.flatten(0, 1), downsample)
     occ_logits = out["occupancy_logits"].flatten(0, 1)
@@ -94,5 +132,24 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     perception = F.binary_cross_entropy_with_logits(out["perception_logits"].flatten(0, 1), seen_share)
     com = out["transmitted"].abs().mean() if out["transmitted"].numel() else logits.new_zeros(())
     total = seg + cfg.communication_weight * com + cfg.occupancy_weight * occ + cfg.perception_weight * perception
-    return {"loss": total, "seg": seg.detach(), "com": com.detach(), "occupancy": occ.detach(),
-            "perception": perception.detach()}
+    terms = {"seg": seg.detach(), "com": com.detach(), "occupancy": occ.detach(), "perception": perception.detach()}
+    if lovasz is not None:
+        total = total + cfg.lovasz_weight * lovasz
+        terms["lovasz"] = lovasz.detach()
+    if "depth_logits" in out:
+        if depth is None:
+            raise ValueError("the model has a depth head: pass the depth targets (SwarmTorchDataset(depth_max=...))")
+        logits_d = out["depth_logits"].flatten(0, 1)  # [B·K·N, bins + 1, h, w]
+        if logits_d.shape[-2:] != depth.shape[-2:]:
+            raise ValueError(f"depth targets of {tuple(depth.shape[-2:])} cells for a depth map of "
+                             f"{tuple(logits_d.shape[-2:])}")
+        d = depth_loss(logits_d, depth.flatten(0, 2), depth_max)
+        total = total + cfg.depth_weight * d
+        terms["depth"] = d.detach()
+    if "image_class_logits" in out:
+        if image_class is None:
+            raise ValueError("the model has an image class head: pass the image class targets")
+        ic = F.cross_entropy(out["image_class_logits"].flatten(0, 1), image_class.flatten(0, 2).long(), weight)
+        total = total + cfg.image_class_weight * ic
+        terms["image_class"] = ic.detach()
+    return {"loss": total, **terms}

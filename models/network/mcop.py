@@ -13,7 +13,9 @@ from .aar import AAR
 from .backbone import FPN, ResNet
 from .cafi import CAFI, OccupancyHead, aggregate
 from .config import MCOPConfig
+from .depth import DepthHead
 from .dmpg import DMPG
+from .image_aux import ImageClassHead
 from .safe import SAFE, SAFEConfig
 from .wire import WireConfig, transmit
 
@@ -30,6 +32,8 @@ class MCOP(nn.Module):
         self.safe = SAFE(SAFEConfig(query_grid=q, embed_dims=cfg.embed_dims, num_heads=cfg.num_heads,
                                     num_levels=cfg.num_levels, anchors=cfg.anchors, image_points=cfg.image_points,
                                     voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims))
+        self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins) if cfg.depth_bins else None
+        self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes) if cfg.image_classes else None
         self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,
                        cfg.aar_straight_through)
         self.bev_geometry = BevGeometry(shape=(q.shape[1], q.shape[0]), cell=(q.voxel_size[1], q.voxel_size[0]))
@@ -44,15 +48,23 @@ class MCOP(nn.Module):
     # ---- the three stages (the export cuts exactly here) ------------------------------------------
     def encode(self, images: torch.Tensor, ego_to_pixel: torch.Tensor) -> dict[str, torch.Tensor]:
         """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
-        bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X']."""
+        bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X'], and with their heads
+        depth_logits [B·N, bins + 1, h0, w0] and image_class_logits [B·N, classes, h0, w0] on the
+        stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat)."""
         B, N, H, W, _ = images.shape
         # contiguous: a channels-last-strided input makes torch 2.13's CPU conv backward segfault
         x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float().contiguous()  # [B·N, 3, H, W]
         x = (x - self.mean) / self.std
         feats = self.fpn(self.backbone(x))
-        occ = self.safe(feats, ego_to_pixel.float(), (W, H))
+        depth = None if self.depth is None else self.depth(feats[0])
+        occ = self.safe(feats, ego_to_pixel.float(), (W, H), depth, self.cfg.depth_max)
         bev, occ_logits = self.aar(occ)
-        return {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
+        out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
+        if depth is not None:
+            out["depth_logits"] = depth
+        if self.image_classes is not None:
+            out["image_class_logits"] = self.image_classes(feats[0])
+        return out
 
     def mask(self, bev_feat: torch.Tensor, altitude: torch.Tensor) -> dict[str, torch.Tensor]:
         """bev_feat [B, C_bev, Y', X'], altitude [B] m → quality, support, request [B, Y', X']."""
@@ -100,6 +112,7 @@ class MCOP(nn.Module):
         return {"logits": torch.stack(logits, 1),
                 "occupancy_logits": enc["occupancy_logits"].unflatten(0, (B, K)),
                 "perception_logits": masks["perception_logits"].unflatten(0, (B, K)),
+                **{k: enc[k].unflatten(0, (B, K)) for k in ("depth_logits", "image_class_logits") if k in enc},
                 "support": support,
                 "transmitted": torch.stack(sent, 1) if sent else bev.new_zeros((B, 0) + bev.shape[2:]),
                 "transmitted_cells": torch.stack(cells_sent, 1) if cells_sent else request.new_zeros((B, 0) +

@@ -18,6 +18,7 @@ from mcop_edge.runtime.grid import EgoGrid
 
 from .backbone import FIRST_LEVEL_STRIDE
 from .deform_attn import MSDeformAttn, ms_deform_attn
+from .depth import anchor_depth_weight
 
 
 @dataclass(frozen=True)
@@ -49,21 +50,22 @@ def anchor_points(grid: EgoGrid, anchors: int) -> torch.Tensor:
 
 
 def project_anchors(anchors_ego: torch.Tensor, ego_to_pixel: torch.Tensor, image_size: tuple[int, int],
-                    eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+                    eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Normalised image coordinates [B, N, Q, A, 2] in [0, 1] (0 and 1 = outer pixel edges) of ego
-    anchors [Q, A, 3] in N cameras (ego_to_pixel [B, N, 4, 4]), and a bool [B, N, Q, A] of those in
-    front of the camera and inside the image."""
+    anchors [Q, A, 3] in N cameras (ego_to_pixel [B, N, 4, 4]), a bool [B, N, Q, A] of those in
+    front of the camera and inside the image, and their camera z-depth [B, N, Q, A] in metres."""
     W, H = image_size
     Q, A, _ = anchors_ego.shape
-    homog = torch.cat([anchors_ego, torch.ones_like(anchors_ego[..., :1])], -1).reshape(1, 1, Q * A, 4)
-    cam = homog @ ego_to_pixel.transpose(-1, -2)  # [B, N, Q·A, 4]: (u·d, v·d, d, 1)
+    homog = torch.cat([anchors_ego, torch.ones_like(anchors_ego[..., :1])], -1).reshape(1, 1, Q * A, 4).float()
+    with torch.autocast(ego_to_pixel.device.type, enabled=False):  # u·d is ~1e4: bfloat16 would be pixels off
+        cam = homog @ ego_to_pixel.float().transpose(-1, -2)  # [B, N, Q·A, 4]: (u·d, v·d, d, 1)
     depth = cam[..., 2:3]
     uv = cam[..., :2] / depth.clamp(min=eps)  # pixel coordinates, centres at integers
     scale = torch.tensor([W, H], dtype=uv.dtype, device=uv.device)
     norm = (uv + 0.5) / scale
     valid = (depth[..., 0] > eps) & (norm >= 0).all(-1) & (norm <= 1).all(-1)
     B, N = ego_to_pixel.shape[:2]
-    return norm.view(B, N, Q, A, 2), valid.view(B, N, Q, A)
+    return norm.view(B, N, Q, A, 2), valid.view(B, N, Q, A), depth.view(B, N, Q, A)
 
 
 def level_scale(image_size: tuple[int, int], level_shapes: list[tuple[int, int]],
@@ -97,9 +99,11 @@ class VoxelImageAttention(nn.Module):
         nn.init.zeros_(self.attention_weights.bias)
 
     def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
-                feats: list[torch.Tensor], scale: torch.Tensor) -> torch.Tensor:
+                feats: list[torch.Tensor], scale: torch.Tensor,
+                anchors_weight: torch.Tensor | None = None) -> torch.Tensor:
         """query [B, Q, C]; anchors_uv [B, N, Q, A, 2] normalised to the image; anchors_valid
-        [B, N, Q, A]; feats: per level [B·N, C, h, w]; scale [L, 2] from `level_scale`. Returns [B, Q, C]."""
+        [B, N, Q, A]; feats: per level [B·N, C, h, w]; scale [L, 2] from `level_scale`;
+        anchors_weight [B, N, Q, A] scales what each anchor samples (depth.py), None: 1. Returns [B, Q, C]."""
         cfg = self.cfg
         B, Q, C = query.shape
         N = anchors_uv.shape[1]
@@ -112,7 +116,8 @@ class VoxelImageAttention(nn.Module):
         ref = anchors_uv.view(B, N, Q, 1, 1, A, 1, 2) * scale.to(query.dtype).view(1, 1, 1, 1, L, 1, 1, 2)
         loc = (ref + offsets).view(B * N, Q, H, L, A * P, 2)  # [B·N, Q, heads, L, A·P, 2]
         weights = self.attention_weights(query).view(B, 1, Q, H, L * A * P).softmax(-1)
-        seen = anchors_valid.view(B, N, Q, 1, 1, A, 1).to(query.dtype)
+        seen = anchors_valid.to(query.dtype) if anchors_weight is None else anchors_valid * anchors_weight
+        seen = seen.view(B, N, Q, 1, 1, A, 1)
         weights = (weights.view(B, 1, Q, H, L, A, P) * seen).view(B * N, Q, H, L, A * P)
         out = ms_deform_attn(value, shapes, loc, weights).view(B, N, Q, C)  # [B, N, Q, C]
         cams = anchors_valid.any(-1).to(query.dtype)  # [B, N, Q]: camera sees the query
@@ -147,8 +152,8 @@ class SAFELayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(C, cfg.ffn_dims), nn.ReLU(inplace=True), nn.Linear(cfg.ffn_dims, C))
         self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
 
-    def forward(self, query, anchors_uv, anchors_valid, feats, scale):
-        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats, scale))
+    def forward(self, query, anchors_uv, anchors_valid, feats, scale, anchors_weight=None):
+        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats, scale, anchors_weight))
         query = self.norms[1](query + self.voxel_attn(query))
         return self.norms[2](query + self.ffn(query))
 
@@ -164,14 +169,16 @@ class SAFE(nn.Module):
         self.register_buffer("anchors", anchor_points(cfg.query_grid, cfg.anchors), persistent=False)
         self.layers = nn.ModuleList(SAFELayer(cfg) for _ in range(cfg.layers))
 
-    def forward(self, feats: list[torch.Tensor], ego_to_pixel: torch.Tensor,
-                image_size: tuple[int, int]) -> torch.Tensor:
-        """feats: per level [B·N, C, h, w]; ego_to_pixel [B, N, 4, 4] for images of `image_size` (W, H)."""
+    def forward(self, feats: list[torch.Tensor], ego_to_pixel: torch.Tensor, image_size: tuple[int, int],
+                depth_logits: torch.Tensor | None = None, depth_max: float = 0.0) -> torch.Tensor:
+        """feats: per level [B·N, C, h, w]; ego_to_pixel [B, N, 4, 4] for images of `image_size` (W, H);
+        depth_logits [B·N, bins + 1, h0, w0] of the first level's pixels for depth-aware attention (depth.py)."""
         X, Y, Z = self.cfg.query_grid.shape
         B = ego_to_pixel.shape[0]
-        uv, valid = project_anchors(self.anchors, ego_to_pixel, image_size)
+        uv, valid, depth = project_anchors(self.anchors, ego_to_pixel, image_size)
+        weight = None if depth_logits is None else anchor_depth_weight(depth_logits, uv, depth, depth_max)
         scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats]).to(uv.device)
         query = self.queries[None].expand(B, -1, -1)
         for layer in self.layers:
-            query = layer(query, uv, valid, feats, scale)
+            query = layer(query, uv, valid, feats, scale, weight)
         return query.transpose(1, 2).reshape(B, -1, Z, Y, X)  # F_occ [B, C, Z', Y', X']

@@ -99,3 +99,20 @@ def test_runtime_selection_and_aggregation_equal_the_training_code(mode):
     assert np.array_equal(mask, mask_t[0].numpy()) and np.allclose(received, received_t[0].numpy(), atol=1e-5)
     empty, none = collab.aggregate([], [], (4, 16, 16))
     assert not empty.any() and not none.any() and empty.shape == (4, 16, 16)
+
+
+def test_the_warp_stays_float32_under_bfloat16_autocast():
+    """`mcop-edge train --amp on`: the sampling positions must not be rounded to bfloat16 (a cell's
+    position in metres times a rotation); only the sampled features are."""
+    rng = np.random.default_rng(5)
+    src = torch.tensor(rng.standard_normal((1, 4, 16, 16)), dtype=torch.float32)
+    mask = torch.tensor(rng.random((1, 16, 16)) > 0.5).float()
+    At = torch.tensor(affine([3.3, -7.1, 50], 0.7, [-4.2, 6.6, 55], -1.1), dtype=torch.float32)[None]
+    ref_f, ref_m = TW.warp_features(src, GEOM, At), TW.warp_mask(mask, GEOM, At)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pix = TW.source_pixels(GEOM, At)
+        got_f = TW.warp_features(src.bfloat16(), GEOM, At)
+        got_m = TW.warp_mask(mask, GEOM, At)
+    assert pix.dtype == torch.float32 and torch.equal(pix, TW.source_pixels(GEOM, At))
+    assert torch.equal(got_m, ref_m)
+    assert torch.allclose(got_f, ref_f, atol=0.02 * float(ref_f.abs().max()))  # only the inputs' bfloat16 rounding

@@ -1,5 +1,6 @@
 """The loss terms against hand-computed values."""
 
+import pytest
 import torch
 
 from mcop_edge.models.network.losses import observed_share
@@ -28,3 +29,32 @@ def test_unobservable_pillars_score_zero_and_voxels_only_seen_do_not_count():
     assert torch.equal(share, torch.tensor([[[0.0, 0.0], [0.0, 1.0]]]))  # [y, x]: only (y=1, x=1)
     share = observed_share(torch.zeros_like(seen), observable, (2, 2, 2))
     assert torch.equal(share, torch.zeros(1, 1, 1))
+
+
+def test_lovasz_grad_and_softmax_by_hand():
+    from mcop_edge.models.network.losses import lovasz_grad, lovasz_softmax
+
+    # errors of class 1 sorted 0.4, 0.2, 0.1 with ground truth 1, 0, 1: prefix Jaccard losses 1/2, 2/3, 1
+    assert lovasz_grad(torch.tensor([1.0, 0.0, 1.0])).tolist() == pytest.approx([0.5, 1 / 6, 1 / 3])
+    p1 = torch.tensor([0.9, 0.2, 0.6])
+    probs = torch.stack([1 - p1, p1], 1)
+    target = torch.tensor([1, 0, 1])
+    # class 1: errors sorted 0.4, 0.2, 0.1 with the gradient above
+    class1 = 0.4 * 0.5 + 0.2 / 6 + 0.1 / 3
+    # class 0: errors 0.1, 0.2, 0.4 with ground truth 0, 1, 0; sorted 0.4 (gt 0), 0.2 (gt 1), 0.1 (gt 0):
+    # intersections 1, 0, 0 and unions 2, 2, 3 → prefix losses 1/2, 1, 1 → gradient 1/2, 1/2, 0
+    class0 = 0.4 * 0.5 + 0.2 * 0.5 + 0.1 * 0.0
+    assert float(lovasz_softmax(probs, target)) == pytest.approx((class0 + class1) / 2, rel=1e-6)
+
+
+def test_lovasz_softmax_of_hard_predictions_is_one_minus_the_mean_iou_of_the_present_classes():
+    from mcop_edge.models.network.losses import lovasz_softmax
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.randint(0, 4, (200,), generator=g)
+    target[target == 3] = 2  # class 3 absent from the target: not averaged
+    pred = torch.where(torch.rand(200, generator=g) < 0.7, target, torch.randint(0, 4, (200,), generator=g))
+    probs = torch.nn.functional.one_hot(pred, 4).float()
+    ious = [((pred == c) & (target == c)).sum() / ((pred == c) | (target == c)).sum() for c in (0, 1, 2)]
+    assert float(lovasz_softmax(probs, target)) == pytest.approx(1 - float(torch.stack(ious).mean()), rel=1e-6)
+    assert float(lovasz_softmax(torch.nn.functional.one_hot(target, 4).float(), target)) == 0.0

@@ -38,14 +38,18 @@ def test_anchor_points_sit_inside_their_voxels_in_z_major_order():
 def test_projection_matches_runtime_geometry_and_flags_points_out_of_view():
     E = oblique_ego_to_pixel()
     pts = anchor_points(GRID, 2)
-    uv, valid = project_anchors(pts, E[None, None], (64, 32))
+    uv, valid, z = project_anchors(pts, E[None, None], (64, 32))
     ref_uv, depth = G.project(E.double().numpy(), pts.double().numpy())
+    assert np.allclose(z[0, 0].numpy(), depth, rtol=1e-5)
     inside = (depth > 1e-3) & (ref_uv[..., 0] >= -0.5) & (ref_uv[..., 0] <= 63.5) & \
         (ref_uv[..., 1] >= -0.5) & (ref_uv[..., 1] <= 31.5)
     assert np.array_equal(valid[0, 0].numpy(), inside)
     assert 0 < inside.mean() < 1  # a forward camera sees part of the grid
     got = uv[0, 0].numpy() * [64, 32] - 0.5
     assert np.allclose(got[inside], ref_uv[inside], atol=1e-3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # `train --amp on`: u·d ~ 1e4 must stay float32
+        uv_amp, valid_amp, z_amp = project_anchors(pts, E[None, None], (64, 32))
+    assert uv_amp.dtype == torch.float32 and torch.equal(uv_amp, uv) and torch.equal(valid_amp, valid)
 
 
 def test_a_camera_that_sees_nothing_contributes_nothing():

@@ -74,6 +74,24 @@ def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, 
     assert model.cfg.dmpg.mode == "full" and state["train"]["select"] == "full"
 
 
+def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
+    out = tmp_path / "depth"
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1",
+            "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on", "--quiet")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.depth_bins == 8 and model.cfg.image_classes
+    assert state["train"]["lovasz"] == 0.5 and state["train"]["amp"] is True
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert rows[-1]["depth"] > 0 and rows[-1]["lovasz"] > 0 and rows[-1]["image_class"] > 0
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "3", "--epochs", "1",
+            "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--resume", "--quiet")  # no --amp on
+    assert r.returncode == 2 and "amp: True in the run, False now" in r.stderr
+
+
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     r = run("train", "--data", str(tmp_path), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "no index.json" in r.stderr
@@ -83,6 +101,10 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "between 0 and 1" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--aar-straight-through", "yes")
     assert r.returncode == 2 and "must be 'on' or 'off', got 'yes'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--lovasz", "-1")
+    assert r.returncode == 2 and "must be a weight of 0 or more, got '-1'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-bins", "-3")
+    assert r.returncode == 2 and "--depth-bins" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--select", "some")
     assert r.returncode == 2 and "invalid choice: 'some'" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"))

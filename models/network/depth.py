@@ -1,0 +1,77 @@
+"""Depth-aware Voxel-Image Attention: a per-pixel depth distribution that tells each voxel query
+whether the camera sees its anchors, or sees something in front of or behind them.
+
+Without it, every voxel query along one camera ray reads the same image features, and only the
+learned offsets and the cross-voxel attention can tell the voxel where the surface is from the
+voxels in front of it and behind it. So one oblique camera smears a building along its rays.
+The depth head predicts, on the stride-8 FPN map, a distribution over `bins` depth bins of
+`depth_max / bins` metres of camera z, plus one more class "nothing inside the grid". Each anchor
+then weighs what it samples by the probability of its own depth at its pixel, relative to the
+pixel's most likely bin:
+
+    w(anchor) = P(bin(d) | pixel) / max_b P(b | pixel)     (bilinear in d between bin centres)
+
+A uniform (untrained) distribution gives w = 1 everywhere, the attention without depth; a sharp
+one gives w ≈ 1 on the surface and ≈ 0 in front of and behind it. The head is supervised by the
+first occupied voxel of the labels along each pixel's ray (`models/data/image_targets.py`), so
+every labelled dataset supervises it, not only those with LiDAR or a mesh. docs/MODEL.md, "Depth".
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class DepthHead(nn.Module):
+    """Stride-8 FPN map [B·N, C, h, w] → depth logits [B·N, bins + 1, h, w] (the last: nothing in the grid)."""
+
+    def __init__(self, channels: int, bins: int) -> None:
+        super().__init__()
+        self.bins = bins
+        self.net = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels),
+                                 nn.ReLU(inplace=True), nn.Conv2d(channels, bins + 1, 1))
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.net(feat)
+
+
+def bin_interpolation(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:
+    """Weights [..., bins] of a camera z-depth [...] m over the bin centres (b + 0.5)·Δ, Δ = depth_max / bins:
+    linear between the two nearest centres, clamped to the first and last centre."""
+    step = depth_max / bins
+    centres = (torch.arange(bins, dtype=depth.dtype, device=depth.device) + 0.5) * step
+    d = depth.clamp(min=0.5 * step, max=depth_max - 0.5 * step)
+    return (1.0 - (d[..., None] - centres).abs() / step).clamp(min=0.0)
+
+
+def anchor_depth_weight(depth_logits: torch.Tensor, anchors_uv: torch.Tensor, anchors_depth: torch.Tensor,
+                        depth_max: float) -> torch.Tensor:
+    """How much each anchor's own depth is the one its pixel sees: depth_logits [B·N, bins + 1, h, w];
+    anchors_uv [B, N, Q, A, 2] normalised to the image (as `safe.project_anchors` gives them; the
+    stride-8 map covers the tiny and paper images exactly); anchors_depth [B, N, Q, A] camera z in m.
+    Returns [B, N, Q, A] in [0, 1]: P(bin(d)) / max_b P(b) at the anchor's pixel (bilinear in both)."""
+    B, N, Q, A, _ = anchors_uv.shape
+    bins = depth_logits.shape[1] - 1
+    prob = depth_logits.softmax(1)  # [B·N, bins + 1, h, w]
+    grid = (2.0 * anchors_uv - 1.0).clamp(-2.0, 2.0).view(B * N, Q * A, 1, 2)
+    at = F.grid_sample(prob, grid, mode="bilinear", padding_mode="zeros",
+                       align_corners=False)[..., 0]  # [B·N, bins + 1, Q·A]
+    interp = bin_interpolation(anchors_depth.reshape(B * N, Q * A), bins, depth_max)  # [B·N, Q·A, bins]
+    own = (at[:, :bins] * interp.transpose(1, 2)).sum(1)  # [B·N, Q·A]
+    peak = at.amax(1).clamp(min=1e-6)
+    return (own / peak).view(B, N, Q, A)
+
+
+def depth_bin_target(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:
+    """Class [...] long of camera z-depths [...] m: the bin floor(d / Δ), and `bins` ("nothing in the
+    grid") where d is inf or ≥ depth_max."""
+    step = depth_max / bins
+    b = torch.floor(depth.clamp(min=0.0, max=depth_max) / step).long()
+    return torch.where(torch.isfinite(depth) & (depth < depth_max), b.clamp(max=bins - 1), torch.full_like(b, bins))
+
+
+def depth_loss(depth_logits: torch.Tensor, depth: torch.Tensor, depth_max: float) -> torch.Tensor:
+    """Cross-entropy of depth logits [M, bins + 1, h, w] against camera z-depths [M, h, w] (inf: no hit)."""
+    return F.cross_entropy(depth_logits, depth_bin_target(depth, depth_logits.shape[1] - 1, depth_max))

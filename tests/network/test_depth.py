@@ -1,0 +1,181 @@
+"""Depth-aware Voxel-Image Attention (models/network/depth.py) and its targets from the labels
+(models/data/image_targets.py): hand-computed values, the ray cast against the generator's own
+visibility on a generated scene, and the runtime form and ONNX graph of a model with a depth head."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mcop_edge.export.runtime_forms import runtime_form
+from mcop_edge.models.data.image_targets import cell_centres, feature_cells, first_hit
+from mcop_edge.models.data.reader import SynthDataset
+from mcop_edge.models.network.backbone import FIRST_LEVEL_STRIDE, FPN, ResNet
+from mcop_edge.models.network.config import network_config
+from mcop_edge.models.network.depth import anchor_depth_weight, bin_interpolation, depth_bin_target, depth_loss
+from mcop_edge.models.network.mcop import MCOP
+from mcop_edge.runtime import geometry as G
+from mcop_edge.runtime.classes import FREE
+from mcop_edge.runtime.grid import EgoGrid
+
+
+def test_bin_interpolation_is_linear_between_centres_and_clamped():
+    # 4 bins of 10 m: centres 5, 15, 25, 35
+    w = bin_interpolation(torch.tensor([5.0, 15.0, 17.5, 20.0, 0.0, 100.0]), 4, 40.0)
+    expected = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0.75, 0.25, 0], [0, 0.5, 0.5, 0], [1, 0, 0, 0], [0, 0, 0, 1]]
+    assert torch.allclose(w, torch.tensor(expected, dtype=torch.float32))
+
+
+def test_depth_bin_target_and_loss_by_hand():
+    d = torch.tensor([0.0, 9.99, 10.0, 39.9, 40.0, 55.0, math.inf])
+    assert depth_bin_target(d, 4, 40.0).tolist() == [0, 0, 1, 3, 4, 4, 4]
+    logits = torch.log(torch.tensor([0.1, 0.2, 0.3, 0.3, 0.1])).view(1, 5, 1, 1).expand(1, 5, 1, 2)
+    got = depth_loss(logits, torch.tensor([[[25.0, math.inf]]]), 40.0)
+    assert float(got) == pytest.approx(-(math.log(0.3) + math.log(0.1)) / 2, rel=1e-6)
+
+
+def test_anchor_weight_is_one_on_the_seen_depth_and_zero_elsewhere():
+    bins, depth_max = 4, 40.0
+    sharp = torch.full((1, bins + 1, 2, 2), -30.0)
+    sharp[:, 2] = 30.0  # every pixel sees the bin of 20–30 m
+    uv = torch.tensor([0.3, 0.6]).expand(1, 1, 3, 1, 2).clone()  # [B, N, Q, A, 2]
+    depth = torch.tensor([25.0, 5.0, 20.0]).view(1, 1, 3, 1)
+    w = anchor_depth_weight(sharp, uv, depth, depth_max)[0, 0, :, 0]
+    assert w.tolist() == pytest.approx([1.0, 0.0, 0.5], abs=1e-6)  # 20 m is half-way between centres 15 and 25
+    uniform = torch.zeros(1, bins + 1, 2, 2)
+    assert anchor_depth_weight(uniform, uv, depth, depth_max).flatten().tolist() == pytest.approx([1.0] * 3)
+    nothing = torch.full((1, bins + 1, 2, 2), -30.0)
+    nothing[:, bins] = 30.0  # the pixel sees nothing inside the grid: no anchor gets its features
+    assert anchor_depth_weight(nothing, uv, depth, depth_max).abs().max() < 1e-6
+
+
+def test_first_hit_of_a_camera_looking_down_on_a_slab_and_a_box():
+    grid = EgoGrid((20, 20, 10), (1.0, 1.0, 1.0))  # x, y in [-10, 10], z in [0, 10]
+    sem = np.full(grid.shape, FREE, np.uint8)
+    sem[:, :, 0] = 1  # ground: its top face at z = 1
+    sem[12:14, 8:12, :4] = 2  # a building 4 m high at x in [2, 4], y in [-2, 2]
+    K = G.intrinsics(8, 8, math.radians(30.0))  # the cell centres' rays meet the ground within ±2.7 m
+    ego_from_cam = G.rigid(G.camera_mount(0.0, math.radians(90.0)), np.array([0.0, 0.0, 21.0]))
+    e2p = G.ego_to_pixel(K, G.invert_rigid(ego_from_cam))
+    depth, cls = first_hit(sem, grid, e2p, (2, 2), 4, 60.0, step=0.05)
+    # straight down from 21 m, the z-depth of the ground's top (z = 1) is 20 m
+    u, v = cell_centres((2, 2), 4)
+    assert u.tolist() == [1.5, 5.5, 1.5, 5.5] and v.tolist() == [1.5, 1.5, 5.5, 5.5]
+    assert depth.min() >= 20.0 and depth.max() <= 20.05 and (cls == 1).all()
+    # a camera 10 m above the building's roof, looking straight down on it: 10 m to the roof
+    ego_from_cam = G.rigid(G.camera_mount(0.0, math.radians(90.0)), np.array([3.0, 0.0, 14.0]))
+    depth, cls = first_hit(sem, grid, G.ego_to_pixel(G.intrinsics(4, 4, math.radians(10.0)),
+                                                     G.invert_rigid(ego_from_cam)), (1, 1), 4, 60.0, step=0.05)
+    assert 10.0 <= depth[0, 0] <= 10.05 and cls[0, 0] == 2
+    # looking up: nothing
+    ego_from_cam = G.rigid(G.camera_mount(0.0, math.radians(-90.0)), np.array([0.0, 0.0, 5.0]))
+    depth, cls = first_hit(sem, grid, G.ego_to_pixel(K, G.invert_rigid(ego_from_cam)), (2, 2), 4, 60.0)
+    assert np.isinf(depth).all() and (cls == FREE).all()
+
+
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+def test_feature_cells_are_the_first_fpn_level(preset):
+    cfg = network_config(preset)
+    W, H = cfg.image_size
+    backbone = ResNet(18, 8)  # the strides, not the widths, set the shapes
+    with torch.no_grad():
+        feats = FPN(backbone.out_channels, 8, cfg.fpn_extra_levels)(backbone(torch.zeros(1, 3, H, W)))
+    assert feature_cells((W, H), FIRST_LEVEL_STRIDE) == tuple(feats[0].shape[-2:])
+
+
+def test_first_hits_on_a_generated_scene_are_voxels_the_camera_observes(tiny_bench):
+    """The target's voxel is the surface the generator's ray caster saw: it must lie in the camera's
+    mask_camera (the generator marks the first surface voxel along each pixel as observed). Not
+    every one does: the generator tests the ray of the pixel nearest to the voxel's centre, not
+    the ray of the cell centre (3 % of hits here)."""
+    ds = SynthDataset(tiny_bench["out"], split="train")
+    f = ds[0]
+    H, W = f.images.shape[2:4]
+    cells = feature_cells((W, H), FIRST_LEVEL_STRIDE)
+    inv_hits, total = 0, 0
+    for k in range(f.num_uavs):
+        depth, cls = first_hit(f.semantics[k], f.grid, f.ego_to_pixel[k, 0], cells, FIRST_LEVEL_STRIDE, 120.0)
+        u, v = cell_centres(cells, FIRST_LEVEL_STRIDE)
+        z = depth.reshape(-1)
+        rows = np.isfinite(z)
+        assert rows.mean() > 0.15  # the near part of the grid is in view (the upper image sees beyond it)
+        inv = np.linalg.inv(f.ego_to_pixel[k, 0])
+        pts = (inv @ np.stack([u * z, v * z, z, np.ones_like(z)])[:, rows])[:3].T  # ego [R, 3]
+        idx = np.floor((pts - f.grid.lower) / np.asarray(f.grid.voxel_size)).astype(int)
+        assert (f.semantics[k][tuple(idx.T)] == cls.reshape(-1)[rows]).all()
+        assert (cls.reshape(-1)[rows] != FREE).all()
+        inv_hits += int((~f.mask_camera[k][tuple(idx.T)]).sum())
+        total += int(rows.sum())
+    assert inv_hits / total < 0.05, (inv_hits, total)
+
+
+def test_a_training_batch_carries_the_targets_and_the_losses_reach_both_heads(tiny_bench):
+    from mcop_edge.models.data.source import ModelInput
+    from mcop_edge.models.network.losses import LossConfig
+    from mcop_edge.models.train import SwarmTorchDataset, train_step
+
+    model = MCOP(network_config("tiny", depth_bins=8, image_classes=True))
+    data = SwarmTorchDataset(tiny_bench["out"], "train", None, 0, ModelInput.of(model.cfg), model.cfg.depth_max)
+    batch = {k: v[None] for k, v in data[0].items()}
+    assert batch["depth"].shape == batch["image_class"].shape == (1, 4, 1, 16, 32)
+    hit = torch.isfinite(batch["depth"])
+    assert (batch["image_class"][hit] != FREE).all() and (batch["image_class"][~hit] == FREE).all()
+    losses = train_step(model, batch, True, LossConfig())
+    losses["loss"].backward()
+    assert float(losses["depth"]) > 0 and float(losses["image_class"]) > 0
+    assert model.depth.net[0].weight.grad.abs().sum() > 0
+    assert model.image_classes.net[0].weight.grad.abs().sum() > 0
+    for key, message in (("depth", "depth targets"), ("image_class", "image class targets")):
+        partial = {k: v for k, v in batch.items() if k != key}
+        with pytest.raises(ValueError, match=message):
+            train_step(model, partial, True, LossConfig())
+
+
+def _depth_model(cameras: int = 1) -> MCOP:
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", depth_bins=16, num_cameras=cameras)).eval()
+    for m in model.modules():  # non-trivial offsets, attention and a depth distribution far from uniform
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, std=0.2)
+    torch.nn.init.normal_(model.depth.net[3].weight, std=1.0)
+    return model
+
+
+def _rig(cameras: int) -> torch.Tensor:
+    K = G.intrinsics(256, 128, math.radians(80.0))
+    mats = [G.ego_to_pixel(K, G.invert_rigid(G.rigid(G.camera_mount(2 * math.pi * i / cameras, math.radians(50.0)),
+                                                     np.array([0.0, 0.0, 55.0])))) for i in range(cameras)]
+    return torch.tensor(np.array(mats), dtype=torch.float32)[None]
+
+
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_runtime_form_of_a_depth_model_equals_the_reference(cameras):
+    model = _depth_model(cameras)
+    images = torch.randint(0, 256, (1, cameras, 128, 256, 3), dtype=torch.uint8)
+    e2p = _rig(cameras)
+    with torch.no_grad():
+        a, b = model.encode(images, e2p), runtime_form(model).encode(images, e2p)
+        plain = MCOP(network_config("tiny", num_cameras=cameras)).eval()
+        plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("depth.")})
+        c = plain.encode(images, e2p)
+    err = float((a["occ_feat"] - b["occ_feat"]).abs().max() / a["occ_feat"].abs().max())
+    assert err < 1e-5
+    assert float((a["occ_feat"] - c["occ_feat"]).abs().max()) > 1e-2  # the depth weighting changes the features
+
+
+def test_exported_encoder_of_a_depth_model_runs_in_onnxruntime(tmp_path):
+    import onnxruntime as ort
+
+    from mcop_edge.export.graphs import graph_io
+    from mcop_edge.export.to_onnx import _export_graph
+
+    model = _depth_model()
+    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
+    session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
+    rig = _rig(1)[0].numpy()
+    occ, _ = session.run(None, {"images": images, "ego_to_pixel": rig})
+    with torch.no_grad():
+        ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0].numpy()
+    assert np.abs(occ - ref).max() / np.abs(ref).max() < 1e-4
