@@ -3,6 +3,7 @@ frames, and the communication volume per transmission."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, replace
 
@@ -29,66 +30,96 @@ class EvalConfig:
     max_frames: int | None = None
 
 
+@dataclass(frozen=True)
+class Setting:
+    """One way of running the swarm on frames encoded once: `evaluate_settings` scores several."""
+
+    name: str
+    collaborate: bool = True
+    uavs: int | None = None  # the first N UAVs of each frame are the swarm (default: all)
+    threshold: float | None = None  # DMPG ξ (default: the model's)
+    mode: str | None = None  # "dmpg" or "full" (default: the model's)
+    budget: int | None = None  # bytes per transmission, fp16; the best-quality cells that fit (wire.py)
+
+
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
-    model, state = load_model(cfg.checkpoint)
-    if cfg.threshold is not None or cfg.select is not None:
-        model = with_dmpg(model, cfg.threshold, cfg.select)
+    model, _ = load_model(cfg.checkpoint)
     ds = open_dataset(cfg.data, split=cfg.split, fit=ModelInput.of(model.cfg))
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
-    single_cam, single_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
-    coverage = PillarCoverage()
-    sizes: list[int] = []
-    full_sizes: list[int] = []
-    from tqdm import tqdm
-
+    settings = [Setting("alone", collaborate=False, uavs=cfg.uavs),
+                Setting("together", uavs=cfg.uavs, threshold=cfg.threshold, mode=cfg.select)]
     start = time.perf_counter()
-    with torch.no_grad():
-        for scene, frame in tqdm(keys, desc="eval", unit="frame", disable=not progress):
-            f = ds.load(scene, frame)
-            K = f.num_uavs if cfg.uavs is None else min(cfg.uavs, f.num_uavs)
-            args = (torch.from_numpy(f.images[:K])[None], torch.from_numpy(f.ego_to_pixel[:K]).float()[None],
-                    torch.from_numpy(f.world_from_ego[:K]).float()[None],
-                    torch.from_numpy(f.altitude[:K].astype(np.float32))[None])
-            alone = labels_xyz(model(*args, collaborate=False)["logits"])[0].numpy()
-            out = model(*args, collaborate=True)
-            together = labels_xyz(out["logits"])[0].numpy()
-            cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
-            for k in range(K):
-                single_cam.update(alone[k], f.semantics[k], f.mask_camera[k])
-                single_swarm.update(alone[k], f.semantics[k], f.mask_swarm[k])
-                collab.update(together[k], f.semantics[k], f.mask_swarm[k])
-                received = cells[k * (K - 1):(k + 1) * (K - 1)].any(0)
-                coverage.update(pillar_classes(f.semantics[k], model.cfg.query_downsample),
-                                out["support"][0, k].numpy(), received)
-            C = out["transmitted"].shape[2] if out["transmitted"].numel() else model.aar.out_channels
-            grid_cells = int(np.prod(model.bev_geometry.shape))
-            for pair in cells:  # one per (ego, peer) pair
-                sizes.append(blob_bytes(int(pair.sum()), C, grid_cells))
-                full_sizes.append(blob_bytes(grid_cells, C, grid_cells))
-    sizes_arr = np.array(sizes or [0])
+    res = evaluate_settings(model, ds, keys, settings, progress)
+    alone, together = res["alone"], res["together"]
     return {
         "checkpoint": cfg.checkpoint, "split": cfg.split, "frames": len(keys), "uavs": cfg.uavs,
-        "dmpg_threshold": model.cfg.dmpg.threshold, "dmpg_mode": model.cfg.dmpg.mode, "compress": model.cfg.compress,
-        "single_in_mask_camera": single_cam.summary(), "single_in_mask_swarm": single_swarm.summary(),
-        "collaborative_in_mask_swarm": collab.summary(), "pillar_coverage": coverage.summary(),
-        "cv_bytes": {"mean": float(sizes_arr.mean()), "p95": float(np.percentile(sizes_arr, 95)),
-                     "mean_MB": float(sizes_arr.mean() / 1e6), "mean_KiB": float(sizes_arr.mean() / 1024),
-                     "full_grid_bytes": int(full_sizes[0]) if full_sizes else 0, "transmissions": len(sizes)},
+        "dmpg_threshold": together["dmpg_threshold"], "dmpg_mode": together["dmpg_mode"],
+        "compress": model.cfg.compress, "single_in_mask_camera": alone["in_mask_camera"],
+        "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],
+        "pillar_coverage": together["pillar_coverage"], "cv_bytes": together["cv_bytes"],
         "seconds": round(time.perf_counter() - start, 1),
     }
 
 
-def with_dmpg(model: MCOP, threshold: float | None, mode: str | None) -> MCOP:
-    """The same weights with another DMPG ξ and/or mode (both are pure inference settings)."""
+def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], progress: bool = True) -> dict[str, dict]:
+    """Every setting on the same frames of `ds` (fitted to the model), each frame's UAVs encoded once:
+    per setting, the occupancy metrics inside mask_camera and mask_swarm, the pillar coverage and
+    the bytes of every transmission."""
+    from tqdm import tqdm
+
+    from .network.wire import WireConfig
+
+    dmpgs = {s.name: dmpg_variant(model, s.threshold, s.mode) for s in settings}
+    metrics = {s.name: (OccupancyMetrics(), OccupancyMetrics(), PillarCoverage(), []) for s in settings}
+    C, grid_cells = model.aar.out_channels, int(np.prod(model.bev_geometry.shape))
+    model.eval()
+    with torch.no_grad():
+        for scene, frame in tqdm(keys, desc="eval", unit="frame", disable=not progress):
+            f = ds.load(scene, frame)
+            enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float())
+            enc = {k: v[None] for k, v in enc.items()}  # one frame: [1, K, ...]
+            world = torch.from_numpy(f.world_from_ego).float()[None]
+            altitude = torch.from_numpy(f.altitude.astype(np.float32))[None]
+            for s in settings:
+                K = f.num_uavs if s.uavs is None else min(s.uavs, f.num_uavs)
+                wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
+                out = model.exchange({k: v[:, :K] for k, v in enc.items()}, world[:, :K], altitude[:, :K],
+                                     s.collaborate, wire, dmpgs[s.name])
+                labels = labels_xyz(out["logits"])[0].numpy()
+                cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
+                cam, swarm, coverage, sizes = metrics[s.name]
+                for k in range(K):
+                    cam.update(labels[k], f.semantics[k], f.mask_camera[k])
+                    swarm.update(labels[k], f.semantics[k], f.mask_swarm[k])
+                    received = cells[k * (K - 1):(k + 1) * (K - 1)].any(0) if s.collaborate and K > 1 else \
+                        np.zeros(model.bev_geometry.shape, bool)
+                    coverage.update(pillar_classes(f.semantics[k], model.cfg.query_downsample),
+                                    out["support"][0, k].numpy(), received)
+                sizes += [blob_bytes(int(pair.sum()), C, grid_cells) for pair in cells]  # one per (ego, peer)
+    results = {}
+    for s in settings:
+        cam, swarm, coverage, sizes = metrics[s.name]
+        arr = np.array(sizes or [0])
+        results[s.name] = {
+            "setting": dataclasses.asdict(s), "dmpg_threshold": dmpgs[s.name].cfg.threshold,
+            "dmpg_mode": dmpgs[s.name].cfg.mode, "in_mask_camera": cam.summary(), "in_mask_swarm": swarm.summary(),
+            "pillar_coverage": coverage.summary(),
+            "cv_bytes": {"mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
+                         "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
+                         "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}
+    return results
+
+
+def dmpg_variant(model: MCOP, threshold: float | None, mode: str | None):
+    """The model's DMPG with another ξ and/or mode on the same weights (both are inference settings)."""
     from .network.dmpg import DMPG
 
     dmpg = model.cfg.dmpg
     dmpg = replace(dmpg, threshold=dmpg.threshold if threshold is None else threshold, mode=mode or dmpg.mode)
-    cfg = replace(model.cfg, dmpg=dmpg)
-    old = model.dmpg
-    model.cfg = cfg
-    model.dmpg = DMPG(model.aar.out_channels, model.bev_geometry, cfg.dmpg)
-    model.dmpg.load_state_dict(old.state_dict())
-    return model.eval()
+    if dmpg == model.cfg.dmpg:
+        return model.dmpg
+    variant = DMPG(model.aar.out_channels, model.bev_geometry, dmpg).to(next(model.parameters()).device)
+    variant.load_state_dict(model.dmpg.state_dict())
+    return variant.eval()

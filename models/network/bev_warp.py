@@ -10,6 +10,8 @@ import torch.nn.functional as F
 
 from mcop_edge.runtime.bev_warp import BevGeometry
 
+from .autocast import float32
+
 
 def source_pixels(geom: BevGeometry, src_from_dst_xy: torch.Tensor) -> torch.Tensor:
     """Fractional (column, row) [B, Y, X, 2] in the sender's grid of each receiver cell centre,
@@ -20,7 +22,7 @@ def source_pixels(geom: BevGeometry, src_from_dst_xy: torch.Tensor) -> torch.Ten
     xs = x0 + (torch.arange(X, dtype=dtype, device=device) + 0.5) * dx
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
     c = torch.stack([xx, yy], -1).view(1, Y * X, 2)  # receiver ego (x, y)
-    with torch.autocast(device.type, enabled=False):  # metres to a cell's fraction: never in bfloat16
+    with float32(device):  # metres to a cell's fraction: never in bfloat16
         p = c @ src_from_dst_xy[:, :2, :2].transpose(1, 2) + src_from_dst_xy[:, None, :2, 2]  # [B, Y·X, 2]
     col = (p[..., 0] - x0) / dx - 0.5
     row = (p[..., 1] - y0) / dy - 0.5

@@ -139,7 +139,7 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     if "depth_logits" in out:
         if depth is None:
             raise ValueError("the model has a depth head: pass the depth targets (SwarmTorchDataset(depth_max=...))")
-        logits_d = out["depth_logits"].flatten(0, 1)  # [B·K·N, bins + 1, h, w]
+        logits_d = out["depth_logits"].flatten(0, 2)  # [B·K·N, bins + 1, h, w]
         if logits_d.shape[-2:] != depth.shape[-2:]:
             raise ValueError(f"depth targets of {tuple(depth.shape[-2:])} cells for a depth map of "
                              f"{tuple(logits_d.shape[-2:])}")
@@ -149,7 +149,7 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     if "image_class_logits" in out:
         if image_class is None:
             raise ValueError("the model has an image class head: pass the image class targets")
-        ic = F.cross_entropy(out["image_class_logits"].flatten(0, 1), image_class.flatten(0, 2).long(), weight)
+        ic = F.cross_entropy(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2).long(), weight)
         total = total + cfg.image_class_weight * ic
         terms["image_class"] = ic.detach()
     return {"loss": total, **terms}

@@ -49,7 +49,7 @@ class MCOP(nn.Module):
     def encode(self, images: torch.Tensor, ego_to_pixel: torch.Tensor) -> dict[str, torch.Tensor]:
         """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
         bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X'], and with their heads
-        depth_logits [B·N, bins + 1, h0, w0] and image_class_logits [B·N, classes, h0, w0] on the
+        depth_logits [B, N, bins + 1, h0, w0] and image_class_logits [B, N, classes, h0, w0] on the
         stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat)."""
         B, N, H, W, _ = images.shape
         # contiguous: a channels-last-strided input makes torch 2.13's CPU conv backward segfault
@@ -61,9 +61,9 @@ class MCOP(nn.Module):
         bev, occ_logits = self.aar(occ)
         out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
         if depth is not None:
-            out["depth_logits"] = depth
+            out["depth_logits"] = depth.unflatten(0, (B, N))
         if self.image_classes is not None:
-            out["image_class_logits"] = self.image_classes(feats[0])
+            out["image_class_logits"] = self.image_classes(feats[0]).unflatten(0, (B, N))
         return out
 
     def mask(self, bev_feat: torch.Tensor, altitude: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -87,12 +87,21 @@ class MCOP(nn.Module):
         auxiliary outputs."""
         B, K = images.shape[:2]
         enc = self.encode(images.flatten(0, 1), ego_to_pixel.flatten(0, 1))
-        masks = self.mask(enc["bev_feat"], altitude.flatten(0, 1))
-        occ = enc["occ_feat"].unflatten(0, (B, K))
-        bev = enc["bev_feat"].unflatten(0, (B, K))
-        support = masks["support"].unflatten(0, (B, K))
-        request = masks["request"].unflatten(0, (B, K))
-        quality = masks["quality"].unflatten(0, (B, K))
+        return self.exchange({k: v.unflatten(0, (B, K)) for k, v in enc.items()}, world_from_ego, altitude,
+                             collaborate, wire)
+
+    def exchange(self, enc: dict[str, torch.Tensor], world_from_ego: torch.Tensor, altitude: torch.Tensor,
+                 collaborate: bool = True, wire: WireConfig | None = None,
+                 dmpg: DMPG | None = None) -> dict[str, torch.Tensor]:
+        """Everything after the encoders: masks, selection, transmission and fusion for every ego.
+        enc: `encode`'s outputs per UAV [B, K, ...] (a subset of the UAVs is a smaller swarm);
+        world_from_ego [B, K, 4, 4]; altitude [B, K]; `dmpg` replaces the model's own (another ξ or
+        mode on the same weights, `mcop-edge eval`)."""
+        dmpg = self.dmpg if dmpg is None else dmpg
+        occ, bev = enc["occ_feat"], enc["bev_feat"]
+        B, K = bev.shape[:2]
+        masks = {k: v.unflatten(0, (B, K)) for k, v in dmpg(bev.flatten(0, 1), altitude.flatten(0, 1)).items()}
+        support, request, quality = masks["support"], masks["request"], masks["quality"]
         logits, sent, cells_sent = [], [], []
         for k in range(K):
             feats, cells = [], []
@@ -100,7 +109,7 @@ class MCOP(nn.Module):
                 if j == k:
                     continue
                 A = planar_src_from_dst(world_from_ego[:, k], world_from_ego[:, j])
-                f, c = self.dmpg.select(bev[:, j], support[:, j], request[:, k], A)
+                f, c = dmpg.select(bev[:, j], support[:, j], request[:, k], A)
                 if wire is not None:
                     f, c = transmit(f, c, bev_warp.warp_features(quality[:, j, None], self.bev_geometry, A)[:, 0], wire)
                 feats.append(f)
@@ -110,9 +119,9 @@ class MCOP(nn.Module):
             sent += feats
             cells_sent += cells
         return {"logits": torch.stack(logits, 1),
-                "occupancy_logits": enc["occupancy_logits"].unflatten(0, (B, K)),
-                "perception_logits": masks["perception_logits"].unflatten(0, (B, K)),
-                **{k: enc[k].unflatten(0, (B, K)) for k in ("depth_logits", "image_class_logits") if k in enc},
+                "occupancy_logits": enc["occupancy_logits"],
+                "perception_logits": masks["perception_logits"],
+                **{k: enc[k] for k in ("depth_logits", "image_class_logits") if k in enc},
                 "support": support,
                 "transmitted": torch.stack(sent, 1) if sent else bev.new_zeros((B, 0) + bev.shape[2:]),
                 "transmitted_cells": torch.stack(cells_sent, 1) if cells_sent else request.new_zeros((B, 0) +

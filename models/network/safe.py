@@ -16,6 +16,7 @@ from torch import nn
 
 from mcop_edge.runtime.grid import EgoGrid
 
+from .autocast import float32
 from .backbone import FIRST_LEVEL_STRIDE
 from .deform_attn import MSDeformAttn, ms_deform_attn
 from .depth import anchor_depth_weight
@@ -57,7 +58,7 @@ def project_anchors(anchors_ego: torch.Tensor, ego_to_pixel: torch.Tensor, image
     W, H = image_size
     Q, A, _ = anchors_ego.shape
     homog = torch.cat([anchors_ego, torch.ones_like(anchors_ego[..., :1])], -1).reshape(1, 1, Q * A, 4).float()
-    with torch.autocast(ego_to_pixel.device.type, enabled=False):  # u·d is ~1e4: bfloat16 would be pixels off
+    with float32(ego_to_pixel.device):  # u·d is ~1e4: bfloat16 would be pixels off
         cam = homog @ ego_to_pixel.float().transpose(-1, -2)  # [B, N, Q·A, 4]: (u·d, v·d, d, 1)
     depth = cam[..., 2:3]
     uv = cam[..., :2] / depth.clamp(min=eps)  # pixel coordinates, centres at integers

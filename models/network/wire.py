@@ -6,6 +6,8 @@ the selection `DMPG.select` makes, so that the model trains on what the daemons 
 - **Trimming** to a byte budget drawn uniformly between an empty blob and the untrimmed one; the
   cells kept are the highest-quality ones that fit, as runtime/collab.py `apply_budget` keeps them.
 - **Dropped peers**: a transmission that never arrives (lost, late past the deadline, peer down).
+- A **fixed budget** (`budget`) trims every transmission the same way: the byte-budget curve of
+  `mcop-edge eval` uses it on the checkpoint, where `eval --models` runs the daemons' own code.
 
 A frame that arrives late but in time is not simulated: the sender warps it with the pose of its own
 frame, so the static scene stays registered; only what moved in between differs (docs/MODEL.md).
@@ -27,11 +29,14 @@ class WireConfig:
     int8_share: float = 0.25  # transmissions rounded to int8; the others to fp16 (the daemon's default)
     trim_share: float = 0.25  # transmissions trimmed to a random byte budget
     drop_share: float = 0.1  # transmissions that never arrive
+    budget: int | None = None  # every transmission trimmed to this many bytes (`mcop-edge eval`'s byte budgets)
 
     def __post_init__(self) -> None:
         for name in ("int8_share", "trim_share", "drop_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"wire {name} must be in [0, 1], got {getattr(self, name)}")
+        if self.budget is not None and self.budget < 0:
+            raise ValueError(f"wire budget must be 0 or more bytes, got {self.budget}")
 
 
 FP16_WIRE = WireConfig(int8_share=0.0, trim_share=0.0, drop_share=0.0)  # every blob fp16, whole, delivered
@@ -77,6 +82,8 @@ def transmit(feats: torch.Tensor, cells: torch.Tensor, quality: torch.Tensor,
         trim, drop = torch.rand(()) < cfg.trim_share, torch.rand(()) < cfg.drop_share
         if drop:
             c = torch.zeros_like(c)
+        elif cfg.budget is not None:
+            c = keep_best(c, quality[b], min(int(c.sum()), cells_within(cfg.budget, C, Y * X, dtype)))
         elif trim:
             n = int(c.sum())
             lo, hi = blob_bytes(0, C, Y * X, dtype), blob_bytes(n, C, Y * X, dtype)

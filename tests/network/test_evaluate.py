@@ -1,0 +1,56 @@
+"""`evaluate_settings` scores several ways of running the swarm on frames encoded once: each must
+give what the model's own forward gives for that setting, run on its own."""
+
+import numpy as np
+import torch
+
+from mcop_edge.models.data.reader import SynthDataset
+from mcop_edge.models.evaluate import Setting, dmpg_variant, evaluate_settings
+from mcop_edge.models.network.config import network_config
+from mcop_edge.models.network.dmpg import DMPGConfig
+from mcop_edge.models.network.mcop import MCOP, labels_xyz
+from mcop_edge.runtime.blob_size import blob_bytes
+from mcop_edge.runtime.miou import OccupancyMetrics
+
+
+def _model() -> MCOP:
+    torch.manual_seed(3)
+    # ξ 0.65: an untrained model's near half of the grid is supported, the far half requested
+    return MCOP(network_config("tiny", dmpg=DMPGConfig(threshold=0.65))).eval()
+
+
+def _forward(model, f, uavs, collaborate):
+    args = (torch.from_numpy(f.images[:uavs])[None], torch.from_numpy(f.ego_to_pixel[:uavs]).float()[None],
+            torch.from_numpy(f.world_from_ego[:uavs]).float()[None],
+            torch.from_numpy(f.altitude[:uavs].astype(np.float32))[None])
+    with torch.no_grad():
+        return model(*args, collaborate=collaborate)
+
+
+def test_every_setting_equals_the_forward_run_on_its_own(tiny_bench):
+    model = _model()
+    ds = SynthDataset(tiny_bench["out"], split="train")
+    keys = ds.keys[:2]
+    settings = [Setting("alone", collaborate=False), Setting("together"), Setting("three", uavs=3),
+                Setting("strict", threshold=0.9), Setting("full", mode="full"), Setting("small", budget=256)]
+    res = evaluate_settings(model, ds, keys, settings, progress=False)
+    for s, uavs in (("alone", 4), ("together", 4), ("three", 3)):
+        swarm = OccupancyMetrics()
+        sizes = []
+        for key in keys:
+            f = ds.load(*key)
+            out = _forward(model, f, uavs, s != "alone")
+            labels = labels_xyz(out["logits"])[0].numpy()
+            for k in range(uavs):
+                swarm.update(labels[k], f.semantics[k], f.mask_swarm[k])
+            sizes += [blob_bytes(int(c.sum()), 8, 32 * 32) for c in out["transmitted_cells"][0].numpy()]
+        assert res[s]["in_mask_swarm"] == swarm.summary(), s
+        assert res[s]["cv_bytes"]["transmissions"] == len(sizes)
+        assert res[s]["cv_bytes"]["mean"] == (float(np.mean(sizes)) if sizes else 0.0)
+    assert res["together"]["cv_bytes"]["transmissions"] == 2 * 4 * 3 and res["together"]["cv_bytes"]["mean"] > 100
+    assert res["three"]["cv_bytes"]["transmissions"] == 2 * 3 * 2
+    assert res["strict"]["dmpg_threshold"] == 0.9 and res["full"]["dmpg_mode"] == "full"
+    assert res["strict"]["cv_bytes"]["mean"] < res["together"]["cv_bytes"]["mean"] < res["full"]["cv_bytes"]["mean"]
+    assert res["small"]["cv_bytes"]["p95"] <= 256 < res["together"]["cv_bytes"]["p95"]
+    assert model.dmpg.cfg.threshold == 0.65  # the variants left the model's own DMPG alone
+    assert dmpg_variant(model, None, None) is model.dmpg
