@@ -130,6 +130,15 @@ def miou(result: dict, mask: str = "in_mask_swarm") -> float:
     return 100.0 * result[mask]["miou"]
 
 
+def bytes_of(result: dict) -> float:
+    return result["cv_bytes"]["mean"]
+
+
+def gain_kept(r: dict, key: str) -> float:
+    """Share of the unbudgeted gain over alone that setting `key` keeps."""
+    return (miou(r[key]) - miou(r["alone"])) / max(miou(r["together"]) - miou(r["alone"]), 1e-9)
+
+
 def mean_spread(values: list[float]) -> dict:
     """Mean and half the range over seeds (with 2 seeds: each seed is mean ± spread)."""
     v = np.asarray(values, np.float64)
@@ -152,18 +161,18 @@ def summarise(scores: dict) -> dict:
     if "aar" in scores:
         for t in THRESHOLDS:
             key = "together" if t == 0.8 else f"xi{t}"
-            s["selection"][f"dmpg xi={t}"] = {"together": over_seeds("aar", lambda r: miou(r[key])),
-                                              "bytes": over_seeds("aar", lambda r: r[key]["cv_bytes"]["mean"])}
+            s["selection"][f"dmpg xi={t}"] = {"together": over_seeds("aar", lambda r, key=key: miou(r[key])),
+                                              "bytes": over_seeds("aar", lambda r, key=key: bytes_of(r[key]))}
         for n in UAV_COUNTS:
             key = {1: "alone", 4: "together"}.get(n, f"uavs{n}")
-            s["uavs"][n] = over_seeds("aar", lambda r: miou(r[key]))
+            s["uavs"][n] = over_seeds("aar", lambda r, key=key: miou(r[key]))
         s["budget"]["alone"] = {"together": over_seeds("aar", lambda r: miou(r["alone"])),
                                 "bytes": {"mean": 0.0, "spread": 0.0}}
         for b in BUDGETS:
-            s["budget"][b] = {"together": over_seeds("aar", lambda r: miou(r[f"budget{b}"])),
-                              "bytes": over_seeds("aar", lambda r: r[f"budget{b}"]["cv_bytes"]["mean"]),
-                              "gain_kept": over_seeds("aar", lambda r: (miou(r[f"budget{b}"]) - miou(r["alone"]))
-                                                      / max(miou(r["together"]) - miou(r["alone"]), 1e-9))}
+            key = f"budget{b}"
+            s["budget"][b] = {"together": over_seeds("aar", lambda r, key=key: miou(r[key])),
+                              "bytes": over_seeds("aar", lambda r, key=key: bytes_of(r[key])),
+                              "gain_kept": over_seeds("aar", lambda r, key=key: gain_kept(r, key))}
         s["budget"]["none"] = {"together": s["compress"]["aar"]["together"], "bytes": s["compress"]["aar"]["bytes"]}
     if "full" in scores:
         s["selection"]["full (trained and run so)"] = {

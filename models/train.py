@@ -239,6 +239,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 sched.step()
                 step += 1
                 row = {k: round(float(v.detach()), 5) for k, v in losses.items()}
+                if model.depth is not None:  # how far the attention trusts the depth head (network/depth.py)
+                    row["depth_sharpness"] = round(float(model.depth.sharpness.detach()), 5)
                 bar.set_postfix(loss=row["loss"], seg=row["seg"])
                 bar.update(1)
                 if rank == 0 and (step % 10 == 0 or step == total):

@@ -7,12 +7,15 @@ voxels in front of it and behind it. So one oblique camera smears a building alo
 The depth head predicts, on the stride-8 FPN map, a distribution over `bins` depth bins of
 `depth_max / bins` metres of camera z, plus one more class "nothing inside the grid". Each anchor
 then weighs what it samples by the probability of its own depth at its pixel, relative to the
-pixel's most likely bin:
+pixel's most likely bin, raised to a learned sharpness λ = softplus(s) ≥ 0:
 
-    w(anchor) = P(bin(d) | pixel) / max_b P(b | pixel)     (bilinear in d between bin centres)
+    w(anchor) = (P(bin(d) | pixel) / max_b P(b | pixel)) ^ λ     (bilinear in d between bin centres)
 
-A uniform (untrained) distribution gives w = 1 everywhere, the attention without depth; a sharp
-one gives w ≈ 1 on the surface and ≈ 0 in front of and behind it. The head is supervised by the
+A uniform (untrained) distribution, or λ = 0, gives w = 1 everywhere: the attention without depth.
+A sharp one with λ = 1 gives w ≈ 1 on the surface and ≈ 0 in front of and behind it. λ starts at
+0.13, so an untrained head cannot starve the voxels of features, and the task loss decides how far
+to trust the depth (a gate of λ = 1 from the start, with a depth head only 30 % right within one
+bin after 800 steps, cut building IoU from 13.7 to 0.7: docs/RESULTS.md). The head is supervised by the
 first occupied voxel of the labels along each pixel's ray (`models/data/image_targets.py`), so
 every labelled dataset supervises it, not only those with LiDAR or a mesh. docs/MODEL.md, "Depth".
 """
@@ -32,9 +35,15 @@ class DepthHead(nn.Module):
         self.bins = bins
         self.net = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels),
                                  nn.ReLU(inplace=True), nn.Conv2d(channels, bins + 1, 1))
+        self.raw_sharpness = nn.Parameter(torch.tensor(-2.0))  # λ = softplus(-2) = 0.127 at the start
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.net(feat)
+
+    @property
+    def sharpness(self) -> torch.Tensor:
+        """λ ≥ 0 of `anchor_depth_weight`."""
+        return F.softplus(self.raw_sharpness)
 
 
 def bin_interpolation(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:
@@ -47,11 +56,12 @@ def bin_interpolation(depth: torch.Tensor, bins: int, depth_max: float) -> torch
 
 
 def anchor_depth_weight(depth_logits: torch.Tensor, anchors_uv: torch.Tensor, anchors_depth: torch.Tensor,
-                        depth_max: float) -> torch.Tensor:
+                        depth_max: float, sharpness: torch.Tensor | float = 1.0) -> torch.Tensor:
     """How much each anchor's own depth is the one its pixel sees: depth_logits [B·N, bins + 1, h, w];
     anchors_uv [B, N, Q, A, 2] normalised to the image (as `safe.project_anchors` gives them; the
     stride-8 map covers the tiny and paper images exactly); anchors_depth [B, N, Q, A] camera z in m.
-    Returns [B, N, Q, A] in [0, 1]: P(bin(d)) / max_b P(b) at the anchor's pixel (bilinear in both)."""
+    Returns [B, N, Q, A] in [0, 1]: (P(bin(d)) / max_b P(b))^sharpness at the anchor's pixel
+    (bilinear in both)."""
     B, N, Q, A, _ = anchors_uv.shape
     bins = depth_logits.shape[1] - 1
     prob = depth_logits.softmax(1)  # [B·N, bins + 1, h, w]
@@ -61,7 +71,8 @@ def anchor_depth_weight(depth_logits: torch.Tensor, anchors_uv: torch.Tensor, an
     interp = bin_interpolation(anchors_depth.reshape(B * N, Q * A), bins, depth_max)  # [B·N, Q·A, bins]
     own = (at[:, :bins] * interp.transpose(1, 2)).sum(1)  # [B·N, Q·A]
     peak = at.amax(1).clamp(min=1e-6)
-    return (own / peak).view(B, N, Q, A)
+    ratio = (own / peak).clamp(min=1e-6)
+    return torch.exp(sharpness * torch.log(ratio)).view(B, N, Q, A)
 
 
 def depth_bin_target(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:

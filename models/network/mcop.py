@@ -57,7 +57,8 @@ class MCOP(nn.Module):
         x = (x - self.mean) / self.std
         feats = self.fpn(self.backbone(x))
         depth = None if self.depth is None else self.depth(feats[0])
-        occ = self.safe(feats, ego_to_pixel.float(), (W, H), depth, self.cfg.depth_max)
+        sharpness = 1.0 if self.depth is None else self.depth.sharpness
+        occ = self.safe(feats, ego_to_pixel.float(), (W, H), depth, self.cfg.depth_max, sharpness)
         bev, occ_logits = self.aar(occ)
         out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
         if depth is not None:

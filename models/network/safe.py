@@ -171,13 +171,15 @@ class SAFE(nn.Module):
         self.layers = nn.ModuleList(SAFELayer(cfg) for _ in range(cfg.layers))
 
     def forward(self, feats: list[torch.Tensor], ego_to_pixel: torch.Tensor, image_size: tuple[int, int],
-                depth_logits: torch.Tensor | None = None, depth_max: float = 0.0) -> torch.Tensor:
+                depth_logits: torch.Tensor | None = None, depth_max: float = 0.0,
+                depth_sharpness: torch.Tensor | float = 1.0) -> torch.Tensor:
         """feats: per level [B·N, C, h, w]; ego_to_pixel [B, N, 4, 4] for images of `image_size` (W, H);
         depth_logits [B·N, bins + 1, h0, w0] of the first level's pixels for depth-aware attention (depth.py)."""
         X, Y, Z = self.cfg.query_grid.shape
         B = ego_to_pixel.shape[0]
         uv, valid, depth = project_anchors(self.anchors, ego_to_pixel, image_size)
-        weight = None if depth_logits is None else anchor_depth_weight(depth_logits, uv, depth, depth_max)
+        weight = None if depth_logits is None else anchor_depth_weight(depth_logits, uv, depth, depth_max,
+                                                                       depth_sharpness)
         scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats]).to(uv.device)
         query = self.queries[None].expand(B, -1, -1)
         for layer in self.layers:

@@ -47,7 +47,18 @@ def test_anchor_weight_is_one_on_the_seen_depth_and_zero_elsewhere():
     assert anchor_depth_weight(uniform, uv, depth, depth_max).flatten().tolist() == pytest.approx([1.0] * 3)
     nothing = torch.full((1, bins + 1, 2, 2), -30.0)
     nothing[:, bins] = 30.0  # the pixel sees nothing inside the grid: no anchor gets its features
-    assert anchor_depth_weight(nothing, uv, depth, depth_max).abs().max() < 1e-6
+    assert anchor_depth_weight(nothing, uv, depth, depth_max).abs().max() < 1e-5
+    # the learned sharpness λ: (P / peak)^λ, so λ = 0 is the attention without depth
+    assert anchor_depth_weight(sharp, uv, depth, depth_max, 0.0).flatten().tolist() == pytest.approx([1.0] * 3)
+    half = anchor_depth_weight(sharp, uv, depth, depth_max, 0.5)[0, 0, :, 0]
+    assert half.tolist() == pytest.approx([1.0, 1e-3, 0.5 ** 0.5], abs=1e-6)  # 1e-6 floor ^ 0.5
+
+
+def test_the_depth_head_starts_with_a_gentle_gate():
+    from mcop_edge.models.network.depth import DepthHead
+
+    head = DepthHead(8, 4)
+    assert float(head.sharpness.detach()) == pytest.approx(math.log1p(math.exp(-2.0)))  # 0.127
 
 
 def test_first_hit_of_a_camera_looking_down_on_a_slab_and_a_box():
@@ -139,6 +150,7 @@ def _depth_model(cameras: int = 1) -> MCOP:
         if isinstance(m, torch.nn.Linear):
             torch.nn.init.normal_(m.weight, std=0.2)
     torch.nn.init.normal_(model.depth.net[3].weight, std=1.0)
+    torch.nn.init.constant_(model.depth.raw_sharpness, 0.5)  # λ ≈ 0.97: a gate that changes the features
     return model
 
 
