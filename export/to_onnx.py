@@ -33,7 +33,7 @@ from mcop_edge.export import verify
 from mcop_edge.export.graphs import GRAPH_MODULES, graph_io
 from mcop_edge.export.options import DESCRIPTION, add_arguments
 from mcop_edge.export.runtime_forms import runtime_form
-from mcop_edge.models.checkpoint import CheckpointError, config_to_dict, load_model
+from mcop_edge.models.checkpoint import LEGACY_DEFAULTS, CheckpointError, config_to_dict, load_model
 from mcop_edge.models.data.reader import DatasetError
 from mcop_edge.models.data.source import ModelInput, open_dataset
 from mcop_edge.models.network.mcop import MCOP
@@ -64,9 +64,10 @@ class ExportConfig:
 def model_fingerprint(model: MCOP) -> str:
     """sha256 of the configuration and every weight: two UAVs may exchange BEV features only if equal.
     Training-only settings (field metadata `training_only`) do not change what the model computes
-    and are left out."""
+    and are left out, as are fields added since at the value that means their absence."""
     training_only = {f.name for f in dataclasses.fields(model.cfg) if f.metadata.get("training_only")}
     cfg = {k: v for k, v in config_to_dict(model.cfg).items() if k not in training_only}
+    cfg = {k: v for k, v in cfg.items() if k not in LEGACY_DEFAULTS or v != LEGACY_DEFAULTS[k]}  # fields added later
     h = hashlib.sha256(json.dumps(cfg, sort_keys=True, default=list).encode())
     for k, v in sorted(model.state_dict().items()):
         h.update(k.encode())

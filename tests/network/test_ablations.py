@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from mcop_edge.models.ablations import mean_spread
 
 
@@ -12,6 +14,7 @@ def test_mean_and_spread_over_seeds():
     assert mean_spread([20.0, 23.0]) == {"mean": 21.5, "spread": 1.5, "values": [20.0, 23.0]}
 
 
+@pytest.mark.slow  # two short trainings and twelve settings scored: 50 s alone on 2 cores, 105 s beside a training
 def test_ablations_train_score_tabulate_and_plot(val_bench, tmp_path):
     like = tmp_path / "like"
     like.mkdir()

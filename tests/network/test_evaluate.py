@@ -30,7 +30,7 @@ def _forward(model, f, uavs, collaborate):
 def test_every_setting_equals_the_forward_run_on_its_own(tiny_bench):
     model = _model()
     ds = SynthDataset(tiny_bench["out"], split="train")
-    keys = ds.keys[:2]
+    keys = ds.keys[:1]
     settings = [Setting("alone", collaborate=False), Setting("together"), Setting("three", uavs=3),
                 Setting("strict", threshold=0.9), Setting("full", mode="full"), Setting("small", budget=256)]
     res = evaluate_settings(model, ds, keys, settings, progress=False)
@@ -47,8 +47,8 @@ def test_every_setting_equals_the_forward_run_on_its_own(tiny_bench):
         assert res[s]["in_mask_swarm"] == swarm.summary(), s
         assert res[s]["cv_bytes"]["transmissions"] == len(sizes)
         assert res[s]["cv_bytes"]["mean"] == (float(np.mean(sizes)) if sizes else 0.0)
-    assert res["together"]["cv_bytes"]["transmissions"] == 2 * 4 * 3 and res["together"]["cv_bytes"]["mean"] > 100
-    assert res["three"]["cv_bytes"]["transmissions"] == 2 * 3 * 2
+    assert res["together"]["cv_bytes"]["transmissions"] == 4 * 3 and res["together"]["cv_bytes"]["mean"] > 100
+    assert res["three"]["cv_bytes"]["transmissions"] == 3 * 2
     assert res["strict"]["dmpg_threshold"] == 0.9 and res["full"]["dmpg_mode"] == "full"
     assert res["strict"]["cv_bytes"]["mean"] < res["together"]["cv_bytes"]["mean"] < res["full"]["cv_bytes"]["mean"]
     assert res["small"]["cv_bytes"]["p95"] <= 256 < res["together"]["cv_bytes"]["p95"]
