@@ -143,9 +143,9 @@ def test_a_training_batch_carries_the_targets_and_the_losses_reach_both_heads(ti
             train_step(model, partial, True, LossConfig())
 
 
-def _depth_model(cameras: int = 1) -> MCOP:
+def _depth_model(cameras: int = 1, image_classes: bool = False) -> MCOP:
     torch.manual_seed(0)
-    model = MCOP(network_config("tiny", depth_bins=16, num_cameras=cameras)).eval()
+    model = MCOP(network_config("tiny", depth_bins=16, num_cameras=cameras, image_classes=image_classes)).eval()
     for m in model.modules():  # non-trivial offsets, attention and a depth distribution far from uniform
         if isinstance(m, torch.nn.Linear):
             torch.nn.init.normal_(m.weight, std=0.2)
@@ -176,14 +176,17 @@ def test_runtime_form_of_a_depth_model_equals_the_reference(cameras):
     assert float((a["occ_feat"] - c["occ_feat"]).abs().max()) > 1e-2  # the depth weighting changes the features
 
 
-def test_exported_encoder_of_a_depth_model_runs_in_onnxruntime(tmp_path):
+def test_exported_encoder_of_a_depth_model_runs_in_onnxruntime_without_the_image_class_head(tmp_path):
+    import onnx
     import onnxruntime as ort
 
     from mcop_edge.export.graphs import graph_io
     from mcop_edge.export.to_onnx import _export_graph
 
-    model = _depth_model()
+    model = _depth_model(image_classes=True)
     _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
+    names = [i.name for i in onnx.load(str(tmp_path / "encoder.onnx")).graph.initializer]
+    assert any("depth" in n for n in names) and not any("image_classes" in n for n in names)  # training only
     session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
     images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
     rig = _rig(1)[0].numpy()
