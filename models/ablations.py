@@ -118,7 +118,7 @@ def run_all(cfg: AblationConfig, log=print) -> dict:
             scores.setdefault(variant, {})[seed] = score_variant(cfg, run, variant)
     summary = summarise(scores)
     out = Path(cfg.out)
-    (out / "ablations.json").write_text(json.dumps({"config": {**dataclasses.asdict(cfg)}, "scores": scores,
+    (out / "ablations.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "scores": scores,
                                                     "summary": summary}, indent=1) + "\n")
     (out / "ablations.md").write_text(tables(summary, cfg) + "\n")
     if cfg.figures:
@@ -157,7 +157,7 @@ def summarise(scores: dict) -> dict:
                                 "alone_swarm": over_seeds(v, lambda r: miou(r["alone"])),
                                 "together": over_seeds(v, lambda r: miou(r["together"])),
                                 "gain": over_seeds(v, lambda r: miou(r["together"]) - miou(r["alone"])),
-                                "bytes": over_seeds(v, lambda r: r["together"]["cv_bytes"]["mean"])}
+                                "bytes": over_seeds(v, lambda r: bytes_of(r["together"]))}
     if "aar" in scores:
         for t in THRESHOLDS:
             key = "together" if t == 0.8 else f"xi{t}"
@@ -177,7 +177,7 @@ def summarise(scores: dict) -> dict:
     if "full" in scores:
         s["selection"]["full (trained and run so)"] = {
             "together": over_seeds("full", lambda r: miou(r["together"])),
-            "bytes": over_seeds("full", lambda r: r["together"]["cv_bytes"]["mean"])}
+            "bytes": over_seeds("full", lambda r: bytes_of(r["together"]))}
     return s
 
 

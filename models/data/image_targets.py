@@ -39,15 +39,11 @@ def first_hit(semantics: np.ndarray, grid: EgoGrid, ego_to_pixel: np.ndarray, ce
     dirs = (inv[:3, :3] @ np.stack([u, v, np.ones_like(u)])).T  # [R, 3] ego metres per metre of z
     origin = inv[:3, 3]
     t = np.arange(step, depth_max, step)  # [T] camera z of the samples
-    lower = np.asarray(grid.lower, np.float64)
-    voxel = np.asarray(grid.voxel_size, np.float64)
-    shape = np.asarray(grid.shape)
     depth = np.full(len(u), np.inf, np.float32)
     cls = np.full(len(u), FREE, np.uint8)
     for r0 in range(0, len(u), RAYS_PER_CHUNK):
         d = dirs[r0:r0 + RAYS_PER_CHUNK]
-        idx = np.floor((origin + t[None, :, None] * d[:, None, :] - lower) / voxel).astype(np.int64)  # [r, T, 3]
-        inside = ((idx >= 0) & (idx < shape)).all(-1)
+        idx, inside = grid.index_of(origin + t[None, :, None] * d[:, None, :])  # [r, T, 3], [r, T]
         idx = np.where(inside[..., None], idx, 0)
         label = semantics[idx[..., 0], idx[..., 1], idx[..., 2]]  # [r, T]
         occupied = inside & (label != FREE)

@@ -83,7 +83,7 @@ def transmit(feats: torch.Tensor, cells: torch.Tensor, quality: torch.Tensor,
         if drop:
             c = torch.zeros_like(c)
         elif cfg.budget is not None:
-            c = keep_best(c, quality[b], min(int(c.sum()), cells_within(cfg.budget, C, Y * X, dtype)))
+            c = keep_best(c, quality[b], cells_within(cfg.budget, C, Y * X, dtype))
         elif trim:
             n = int(c.sum())
             lo, hi = blob_bytes(0, C, Y * X, dtype), blob_bytes(n, C, Y * X, dtype)
