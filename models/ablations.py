@@ -112,7 +112,8 @@ def run_all(cfg: AblationConfig, log=print) -> dict:
     scores: dict[str, dict[int, dict]] = {}
     for seed in cfg.seeds:
         for variant in cfg.variants:
-            log(f"{variant} seed {seed}: training")
+            done = (Path(cfg.out) / f"{variant}-s{seed}" / "model.pt").is_file()
+            log(f"{variant} seed {seed}: " + ("trained before, in " + cfg.out if done else "training"))
             run = train_variant(cfg, variant, seed)
             log(f"{variant} seed {seed}: scoring")
             scores.setdefault(variant, {})[seed] = score_variant(cfg, run, variant)

@@ -43,6 +43,8 @@ class TrainConfig:
     depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
+    depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
+    image_class_weight: float = LossConfig.image_class_weight  # of the image class head's, with image_classes
     amp: bool = False  # bfloat16 autocast in the forward (CPU with AMX, or CUDA); the losses stay float32
     wire: bool = True  # transmissions go through the wire's rounding, trimming and losses (network/wire.py)
     wire_int8_share: float = WireConfig.int8_share
@@ -56,6 +58,7 @@ class TrainConfig:
     augment: bool = True
     max_steps: int | None = None  # stop early (smoke runs, or a run to --resume); the schedule spans the epochs
     loader_workers: int = 1
+    save_every: int = 100  # steps between writes of last.pt inside an epoch (it is also written at each epoch's end)
     resume: bool = False
 
 
@@ -125,8 +128,8 @@ def build_model(cfg: TrainConfig) -> MCOP:
 
 # TrainConfig fields a resumed run must share with the run it continues (the schedule and batch order
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
-RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "amp", "wire",
-                "wire_int8_share", "wire_trim_share", "wire_drop_share")
+RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "depth_weight",
+                "image_class_weight", "amp", "wire", "wire_int8_share", "wire_trim_share", "wire_drop_share")
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
@@ -207,7 +210,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
         torch.set_rng_state(state["torch_rng"])
     weights = class_weights(supervised_counts(data.ds, cfg.collab))
-    loss_cfg = LossConfig(class_weight=weights, lovasz_weight=cfg.lovasz)
+    loss_cfg = LossConfig(class_weight=weights, lovasz_weight=cfg.lovasz, depth_weight=cfg.depth_weight,
+                          image_class_weight=cfg.image_class_weight)
     wire = wire_config(cfg)
     from tqdm import tqdm
 
@@ -215,6 +219,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                disable=not progress or rank != 0)
     start = time.perf_counter() - seconds0
     log = (out / "log.jsonl").open("a")
+
+    def save_last(epochs_done: int) -> None:
+        """OUT/last.pt: what --resume continues, at `step` (inside epoch `epochs_done` or at its end)."""
+        save_checkpoint(out / "last.pt", model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
+                        step=step, epoch=epochs_done, seconds=time.perf_counter() - start,
+                        torch_rng=torch.get_rng_state(), train=dataclasses.asdict(cfg))
+
     try:
         for epoch in range(epoch0, cfg.epochs):
             if step >= total:
@@ -246,12 +257,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 if rank == 0 and (step % 10 == 0 or step == total):
                     log.write(json.dumps({"step": step, "epoch": epoch, "lr": sched.get_last_lr()[0], **row}) + "\n")
                     log.flush()
+                inside = step < min(total, (epoch + 1) * steps_per_epoch)  # the epoch's end writes it below
+                if rank == 0 and cfg.save_every and step % cfg.save_every == 0 and inside:
+                    save_last(epoch)  # a run killed mid-epoch (a session's end) loses at most save_every steps
             finished = step >= (epoch + 1) * steps_per_epoch
             if rank == 0:
-                save_checkpoint(out / "last.pt", model, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                                step=step, epoch=epoch + 1 if finished else epoch,
-                                seconds=time.perf_counter() - start, torch_rng=torch.get_rng_state(),
-                                train=dataclasses.asdict(cfg))
+                save_last(epoch + 1 if finished else epoch)
     finally:
         bar.close()
         log.close()

@@ -57,8 +57,8 @@ def _unit_float(text: str) -> float:
 def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
                        description="Train the MCOP network: AdamW (peak lr: tiny 1e-3, paper 2e-4) with a cosine "
-                                   "schedule, augmentation, checkpoints (OUT/last.pt each epoch, OUT/model.pt at "
-                                   "the end), resume. "
+                                   "schedule, augmentation, checkpoints (OUT/last.pt every --save-every steps and "
+                                   "each epoch, OUT/model.pt at the end), resume. "
                                    "Multi-GPU: torchrun --nproc-per-node N -m mcop_edge.service.cli train ...")
     p.add_argument("--data", required=True, help="benchmark folder (mcop-edge synth)")
     p.add_argument("--out", required=True, help="run folder")
@@ -88,6 +88,10 @@ def _add_train(sub) -> None:
                         "exported); off (default)")
     p.add_argument("--lovasz", type=_weight, default=0.0, metavar="WEIGHT",
                    help="add Lovász-softmax on the semantics with this weight (docs/MODEL.md); 0 (default): off")
+    p.add_argument("--depth-weight", type=_weight, default=1.0, metavar="WEIGHT",
+                   help="weight of the depth head's cross-entropy, with --depth-bins (default 1)")
+    p.add_argument("--image-class-weight", type=_weight, default=0.5, metavar="WEIGHT",
+                   help="weight of the image class head's cross-entropy, with --image-classes on (default 0.5)")
     p.add_argument("--amp", type=_on_off, default=False, metavar="on|off",
                    help="bfloat16 autocast in the forward (1.4x faster steps on a CPU with AMX; the losses, the "
                         "anchors' projection and the BEV warp stay float32); off (default)")
@@ -96,6 +100,9 @@ def _add_train(sub) -> None:
     p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--max-steps", type=positive_int, help="stop after this many steps (smoke runs)")
+    p.add_argument("--save-every", type=non_negative_int, default=100, metavar="STEPS",
+                   help="write OUT/last.pt every STEPS steps as well as at each epoch's end, so a killed run "
+                        "resumes close to where it stopped (default 100; 0: at epoch ends only)")
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
     p.add_argument("--quiet", action="store_true")
@@ -108,7 +115,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
-                         lovasz=args.lovasz, image_classes=args.image_classes,
+                         lovasz=args.lovasz, image_classes=args.image_classes, depth_weight=args.depth_weight,
+                         image_class_weight=args.image_class_weight, save_every=args.save_every,
                          threshold=args.threshold,
                          select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,
                          wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,

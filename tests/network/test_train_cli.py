@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -65,6 +66,50 @@ def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one
     assert any(not torch.equal(straight[k], at_two[k]) for k in straight)  # the third step did move the weights
 
 
+def test_a_run_killed_mid_epoch_resumes_from_its_last_save_every_checkpoint(tiny_bench, tmp_path):
+    # a long schedule (the run is killed long before its end); last.pt every 3 steps, not only at epoch ends
+    common = ("--data", tiny_bench["out"], "--epochs", "50", "--threshold", "0.65", "--quiet")
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*CLI, "train", "--out", str(killed), "--save-every", "3", *common],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 300
+        while not (killed / "last.pt").is_file() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        proc.kill()
+        _, err = proc.communicate()
+    assert (killed / "last.pt").is_file(), err.decode()[-2000:]
+    saved = torch.load(killed / "last.pt", weights_only=True)
+    step = saved["step"]
+    assert step > 0 and step % 3 == 0 and not (killed / "model.pt").exists()
+    r = run("train", "--out", str(killed), "--max-steps", str(step + 1), "--resume", *common)
+    assert r.returncode == 0 and f"trained {step + 1} steps" in r.stdout, r.stderr
+    r = run("train", "--out", str(tmp_path / "straight"), "--max-steps", str(step + 1), *common)
+    assert r.returncode == 0, r.stderr
+    straight = torch.load(tmp_path / "straight" / "model.pt", weights_only=True)["model"]
+    resumed = torch.load(killed / "model.pt", weights_only=True)["model"]
+    for k in straight:
+        assert torch.equal(straight[k], resumed[k]), k
+
+
+def test_the_depth_and_image_class_weights_reach_the_total_loss(tiny_bench, tmp_path):
+    out = tmp_path / "weights"
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
+            "--depth-bins", "8", "--image-classes", "on", "--depth-weight", "0.25", "--image-class-weight", "2",
+            "--quiet")
+    assert r.returncode == 0, r.stderr
+    row = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
+    # LossConfig's other weights: communication 0.01, occupancy 1, perception 0.5; rows are rounded to 5 places
+    expected = row["seg"] + 0.01 * row["com"] + row["occupancy"] + 0.5 * row["perception"] + \
+        0.25 * row["depth"] + 2.0 * row["image_class"]
+    assert abs(row["loss"] - expected) < 1e-4 and row["depth"] > 0.1
+    assert json.loads((out / "train.json").read_text())["train"]["depth_weight"] == 0.25
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1",
+            "--depth-bins", "8", "--image-classes", "on", "--image-class-weight", "2", "--resume", "--quiet")
+    assert r.returncode == 2 and "depth_weight: 0.25 in the run, 1.0 now" in r.stderr
+
+
 def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
     out = tmp_path / "full"
     r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
@@ -103,6 +148,10 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "must be 'on' or 'off', got 'yes'" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--lovasz", "-1")
     assert r.returncode == 2 and "must be a weight of 0 or more, got '-1'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-weight", "nan")
+    assert r.returncode == 2 and "must be a weight of 0 or more, got 'nan'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--save-every", "-1")
+    assert r.returncode == 2 and "--save-every" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-bins", "-3")
     assert r.returncode == 2 and "--depth-bins" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--select", "some")
