@@ -10,15 +10,16 @@ recording"). DIR is a nuScenes-format swarm of one UAV (docs/DATASET.md): `mcop-
 
 **Nothing is lost.** A frame's files are written to temporary names, flushed, and renamed; its
 journal entry is renamed last and is the commit point. The tables are derived: they are rebuilt
-from the journal every `FLUSH_EVERY` frames, when the daemon stops, and when a recorder opens the
-folder. That last step also removes what a SIGKILL or power loss left half-written, so after any
+from the journal's entries (kept in memory, so a build does not read the flight back) every
+`FLUSH_EVERY` frames or every tenth of the flight so far, whichever is more (so the cost per frame
+stays flat over a long flight), when the daemon stops, and when a recorder opens the folder. That last step also removes what a SIGKILL or power loss left half-written, so after any
 stop the folder is a readable dataset of every committed frame.
 
 Frames are written by a thread of their own, so a slow card never holds up a frame; up to
 `QUEUE_FRAMES` wait, and one more is counted as not recorded.
 
-**Space is bounded.** Past `max_bytes`, whole scenes go, oldest first (never the scene being
-recorded; if it alone is over, recording pauses and says so).
+**Space is bounded.** Past `max_bytes`, whole scenes go, oldest first, deleted by the writer thread
+(never the scene being recorded; if it alone is over, recording pauses and says so).
 
 A scene is one run of the daemon (`uav<N>-<UTC time of start>`).
 """
@@ -40,7 +41,7 @@ from mcop_edge.runtime.pose import rotation_to_quaternion
 
 RECORDING_FORMAT = "mcop-edge-recording/1"
 VERSION = "v1.0-trainval"
-FLUSH_EVERY = 10  # frames between table rebuilds while recording
+FLUSH_EVERY = 10  # frames between table rebuilds while recording (at least; a tenth of the flight when more)
 QUEUE_FRAMES = 8  # frames waiting for the disk; one more is not recorded (and counted)
 TMP = ".tmp-"
 
@@ -81,21 +82,26 @@ class Recorder:
                  fingerprint: str, max_bytes: float | None = None, log=print) -> None:
         self.root, self.uav, self.cameras = Path(folder), uav_id, camera_names
         self.image_size, self.fingerprint, self.max_bytes, self.log = image_size, fingerprint, max_bytes, log
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # count, bytes, paused, freeing: the request thread and the writer
+        self._tables_lock = threading.Lock()  # one table build at a time (the writer, or close)
         self.root.mkdir(parents=True, exist_ok=True)
         self._check_owner()
         for sub in ("journal", "blobs", "samples", VERSION):
             (self.root / sub).mkdir(exist_ok=True)
         self.repaired = repair(self.root)
+        self._entries = {s: journal_entries(self.root, s) for s in scenes_of(self.root)}  # committed, per scene
         self.scene = f"uav{uav_id}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
         while (self.root / "journal" / self.scene).exists():  # two starts within a second
             self.scene += "b"
         (self.root / "journal" / self.scene).mkdir()
+        self._entries[self.scene] = []
         (self.root / "blobs" / self.scene).mkdir()
         for c in camera_names:
             (self.root / "samples" / channel_of(uav_id, c)).mkdir(exist_ok=True)
         self.count = 0
         self.paused = False
+        self.freeing = False  # older scenes are queued for deletion
+        self.built_at = 0  # committed frames of this scene in the last table build
         self.dropped = 0  # frames not recorded because the writer fell behind
         self.bytes = folder_bytes(self.root)
         self.rebuild()
@@ -173,8 +179,11 @@ class Recorder:
                  "received_us": received_us, "call": call, "world_from_body": world_from_body.tolist(),
                  "pose_json": pose_json, "mavlink": mavlink, "cameras": files}
         write_atomic(self.root / "journal" / self.scene / f"{i:06d}.json", json.dumps(entry).encode())
+        with self._lock:
+            self._entries[self.scene].append(entry)
         self._grew(sum(len(c.data) for c in cameras) + 2048)
-        if (i + 1) % FLUSH_EVERY == 0:
+        done = len(self._entries[self.scene])
+        if done - self.built_at >= max(FLUSH_EVERY, done // 10):
             self.rebuild()
 
     def _write_blobs(self, index: int, received: list[dict]) -> None:
@@ -192,30 +201,47 @@ class Recorder:
             self.bytes += n
 
     def _room(self) -> bool:
-        """Under max_bytes, after deleting the oldest other scenes if needed (called with the lock)."""
-        if self.max_bytes is None or self.bytes < self.max_bytes:
+        """Whether a frame may be recorded (called with the lock, on the request thread: it only decides).
+        Over max_bytes with older scenes on disk, the writer is asked to delete them, ahead of this frame."""
+        if self.max_bytes is None or self.bytes < self.max_bytes or self.freeing:
             if self.paused:
                 self.log(f"recording {self.root}: resumed")
             self.paused = False
             return True
-        for scene in sorted(scenes_of(self.root)):
-            if scene == self.scene or self.bytes < self.max_bytes:
-                continue
-            self.bytes -= delete_scene(self.root, scene)
-            self.log(f"recording {self.root}: deleted scene {scene} for space")
-        if self.bytes >= self.max_bytes:
-            if not self.paused:
-                self.log(f"recording {self.root}: paused, this flight alone holds {self.bytes / 1e9:.2f} GB "
-                         f"(limit {self.max_bytes / 1e9:.2f} GB)")
-            self.paused = True
-            return False
-        return True
+        if any(s != self.scene for s in self._entries):
+            self.freeing = True
+            self._jobs.put((self._free_space, ()))  # FIFO: deleted before this frame is written
+            return True
+        if not self.paused:
+            self.log(f"recording {self.root}: paused, this flight alone holds {self.bytes / 1e9:.2f} GB "
+                     f"(limit {self.max_bytes / 1e9:.2f} GB)")
+        self.paused = True
+        return False
+
+    def _free_space(self) -> None:
+        """On the writer thread: delete the oldest other scenes until the folder is under max_bytes."""
+        try:
+            for scene in sorted(s for s in self._entries if s != self.scene):
+                with self._lock:
+                    if self.bytes < self.max_bytes:
+                        break
+                freed = delete_scene(self.root, scene)
+                with self._lock:
+                    del self._entries[scene]
+                    self.bytes -= freed
+                self.log(f"recording {self.root}: deleted scene {scene} for space")
+        finally:
+            with self._lock:
+                self.freeing = False
 
     # ---- the tables ---------------------------------------------------------------------------------
     def rebuild(self) -> None:
-        """Write the descriptor and the six tables from the journal (atomically, each)."""
-        with self._lock:
-            build_tables(self.root, self.uav, self.cameras, self.image_size, self.fingerprint)
+        """Write the descriptor and the six tables from the committed entries (atomically, each)."""
+        with self._tables_lock:
+            self.built_at = len(self._entries[self.scene])
+            with self._lock:
+                entries = {s: list(e) for s, e in self._entries.items()}
+            build_tables(self.root, self.uav, self.cameras, self.image_size, self.fingerprint, entries)
 
 
 def scenes_of(root: Path) -> list[str]:
@@ -283,15 +309,17 @@ def repair(root: Path) -> dict:
 
 
 def build_tables(root: Path, uav: int, cameras: tuple[str, ...], image_size: tuple[int, int],
-                 fingerprint: str) -> None:
-    """The nuScenes tables and the descriptor of every committed frame."""
+                 fingerprint: str, entries: dict[str, list[dict]] | None = None) -> None:
+    """The nuScenes tables and the descriptor of every committed frame: `entries` per scene, in order
+    (None: read from the journal)."""
     tables = {name: [] for name in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")}
     for c in cameras:
         tables["sensor"].append({"token": f"sensor-{channel_of(uav, c)}", "channel": channel_of(uav, c),
                                  "modality": "camera"})
     scene_names = []
-    for scene in scenes_of(root):
-        entries = journal_entries(root, scene)
+    by_scene = entries if entries is not None else {s: journal_entries(root, s) for s in scenes_of(root)}
+    for scene in sorted(by_scene):
+        entries = by_scene[scene]
         if not entries:
             continue
         scene_names.append(scene)

@@ -158,6 +158,26 @@ def test_space_is_bounded_oldest_scenes_first(tmp_path):
         Recorder(tmp_path, 2, ("front",), (256, 128), "ab" * 32)
 
 
+def test_a_long_flight_keeps_its_tables_close_behind_and_complete_at_the_end(tmp_path):
+    cam = [RecordedCamera("front", b"\xff\xd8" + bytes(200), np.eye(3), (256, 128), np.eye(4))]
+    rec = Recorder(tmp_path, 1, ("front",), (256, 128), "ab" * 32, log=lambda m: None)
+    n = 0
+    while n < 150:
+        if rec.frame(n, {"kind": "frame"}, cam, np.eye(4), None, None) is not None:
+            n += 1
+        time.sleep(0.005)
+    deadline = time.time() + 30
+    while len(journal_entries(tmp_path, rec.scene)) < 150:  # the writer catches up
+        assert time.time() < deadline
+        time.sleep(0.05)
+    time.sleep(0.2)
+    during = NuScenesDataset(tmp_path).scene_frames()[rec.scene]
+    # rebuilt every 10 frames, then every tenth of the flight: never more than 15 behind at 150
+    assert 150 - 15 <= during < 150, during
+    rec.close()
+    assert NuScenesDataset(tmp_path).scene_frames()[rec.scene] == 150
+
+
 def test_replay_refuses_what_is_not_a_recording(tmp_path):
     out = subprocess.run(CLI + ["replay", str(tmp_path), "--url", "http://127.0.0.1:1"], capture_output=True,
                          text=True, timeout=60)
