@@ -12,8 +12,9 @@ recording"). DIR is a nuScenes-format swarm of one UAV (docs/DATASET.md): `mcop-
 journal entry is renamed last and is the commit point. The tables are derived: they are rebuilt
 from the journal's entries (kept in memory, so a build does not read the flight back) every
 `FLUSH_EVERY` frames or every tenth of the flight so far, whichever is more (so the cost per frame
-stays flat over a long flight), when the daemon stops, and when a recorder opens the folder. That last step also removes what a SIGKILL or power loss left half-written, so after any
-stop the folder is a readable dataset of every committed frame.
+stays flat over a long flight), when the daemon stops, and when a recorder opens the folder. That
+last step also removes what a SIGKILL or power loss left half-written, so after any stop the
+folder is a readable dataset of every committed frame.
 
 Frames are written by a thread of their own, so a slow card never holds up a frame; up to
 `QUEUE_FRAMES` wait, and one more is counted as not recorded.
