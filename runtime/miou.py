@@ -87,7 +87,8 @@ class OccupancyMetrics:
 
     def summary(self) -> dict:
         """JSON-ready figures: per-class IoU, precision and recall by name (None for NaN), mIoU,
-        geometric IoU, voxel count."""
+        geometric IoU, voxel count, and the confusion matrix {true class: {predicted class: voxels}}
+        over every class, free included (where a class's false positives really are)."""
         ious = iou_per_class(self.cm)
         precision, recall = precision_recall(self.cm)
 
@@ -102,4 +103,6 @@ class OccupancyMetrics:
             "geometric_iou": clean(geometric_iou(self.cm)),
             "voxels": int(self.cm.sum()),
             "frames": self.frames,
+            "confusion": {CLASS_NAMES[t]: {CLASS_NAMES[p]: int(self.cm[t, p]) for p in range(self.num_classes)}
+                          for t in range(self.num_classes)},
         }

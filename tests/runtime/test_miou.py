@@ -106,6 +106,17 @@ def test_summary_reports_none_for_nan():
     assert s["iou"]["ground"] == 1.0 and s["iou"]["building"] is None
 
 
+def test_summary_has_the_confusion_matrix_by_name_truth_then_prediction():
+    m = OccupancyMetrics()
+    # truth building (2) ×3: predicted building, free (6), free; truth free ×2: predicted building both
+    m.update(np.array([2, 6, 6, 2, 2]), np.array([2, 2, 2, 6, 6]))
+    c = m.summary()["confusion"]
+    assert set(c) == set(c["free"]) == {"others", "ground", "building", "vegetation", "vehicle", "road", "free"}
+    assert c["building"]["building"] == 1 and c["building"]["free"] == 2 and c["free"]["building"] == 2
+    assert sum(sum(row.values()) for row in c.values()) == 5
+    assert m.summary()["precision"]["building"] == pytest.approx(1 / 3)
+
+
 @pytest.mark.parametrize("pred,gt,mask,msg", [
     (np.zeros(3), np.zeros(4), None, "shape"),
     (np.zeros(3), np.zeros(3), np.ones(3), "mask must be bool"),
