@@ -1,4 +1,4 @@
-"""`mcop-edge train`, `eval` and `export`: the training side (the train extra, imported inside the
+"""`mcop-edge train`, `eval`, `calibrate` and `export`: the training side (the train extra, imported inside the
 handlers; `eval --models` runs the exported graphs without torch)."""
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from .cli_util import PROG, CliError, check_writable_file, need_extra, non_negat
 def add_parsers(sub) -> None:
     _add_train(sub)
     _add_eval(sub)
+    _add_calibrate(sub)
     _add_export(sub)
 
 
@@ -197,6 +198,47 @@ def cmd_eval(args: argparse.Namespace) -> int:
     cv = r["cv_bytes"]
     print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
           f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
+    if args.json:
+        write_text(args.json, json.dumps(r, indent=1) + "\n")
+    return 0
+
+
+def _add_calibrate(sub) -> None:
+    p = sub.add_parser("calibrate", help="fit per-class logit offsets on training frames into a new checkpoint",
+                       description="Fit one offset per class on the head's logits (free held at 0) by coordinate "
+                                   "ascent on the mean of mIoU alone in mask_camera and with peers in mask_swarm, "
+                                   "on frames of --split, and write a checkpoint with them folded into the head's "
+                                   "last bias (docs/MODEL.md, \"Calibration\"). Export it as any checkpoint.")
+    p.add_argument("--checkpoint", required=True, help="the trained checkpoint (left as it is)")
+    p.add_argument("--data", required=True, help="a dataset of any source (docs/DATASET.md)")
+    p.add_argument("--out", required=True, help="the calibrated checkpoint to write")
+    p.add_argument("--split", default="train", choices=["train", "val", "test"],
+                   help="the frames to fit on (default train: the validation split stays held out)")
+    p.add_argument("--max-frames", type=positive_int, default=25, help="the split's first N frames (default 25)")
+    p.add_argument("--json", metavar="FILE", help="write the report (offsets, mIoU before and after) here too")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_calibrate)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    cal = need_extra("mcop_edge.models.calibrate", "train")
+    from mcop_edge.models.checkpoint import CheckpointError
+    from mcop_edge.models.data.reader import DatasetError
+
+    check_writable_file(args.out)
+    if args.json:
+        check_writable_file(args.json)
+    try:
+        r = cal.calibrate(cal.CalibrateConfig(data=args.data, checkpoint=args.checkpoint, out=args.out,
+                                              split=args.split, max_frames=args.max_frames),
+                          progress=not args.quiet)
+    except (CheckpointError, DatasetError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print("offsets: " + ", ".join(f"{k} {v:+.2f}" for k, v in r["offsets"].items()))
+    for name in ("alone", "together"):
+        print(f"{name:9s} mIoU on {r['frames']} {r['split']} frames: {r['miou_before'][name]:.2f} -> "
+              f"{r['miou_after'][name]:.2f}")
+    print(f"wrote {args.out}")
     if args.json:
         write_text(args.json, json.dumps(r, indent=1) + "\n")
     return 0
