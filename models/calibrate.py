@@ -29,6 +29,7 @@ from mcop_edge.runtime.miou import confusion_matrix, mean_iou
 
 from .checkpoint import load_model, save_checkpoint
 from .data.source import ModelInput, open_dataset
+from .evaluate import encode_frame
 from .network.mcop import MCOP
 
 STEPS = (1.0, 0.5, 0.25)  # coordinate ascent: each class tries δ_c + k·step, k = ±1..±4, at each step size
@@ -61,10 +62,7 @@ def collect(model: MCOP, ds, keys: list, progress: bool = True) -> dict[str, Vox
     with torch.no_grad():
         for scene, frame in tqdm(keys, desc="calibrate", unit="frame", disable=not progress):
             f = ds.load(scene, frame)
-            enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float())
-            enc = {k: v[None] for k, v in enc.items()}  # one frame: [1, K, ...]
-            world = torch.from_numpy(f.world_from_ego).float()[None]
-            altitude = torch.from_numpy(f.altitude.astype(np.float32))[None]
+            enc, world, altitude = encode_frame(model, f)
             for name, collaborate, masks in (("alone", False, f.mask_camera), ("together", True, f.mask_swarm)):
                 logits = model.exchange(enc, world, altitude, collaborate)["logits"][0]  # [K, C, Z, Y, X]
                 xyz = logits.permute(0, 4, 3, 2, 1).numpy()  # [K, X, Y, Z, C]

@@ -78,10 +78,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     with torch.no_grad():
         for scene, frame in tqdm(keys, desc="eval", unit="frame", disable=not progress):
             f = ds.load(scene, frame)
-            enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float())
-            enc = {k: v[None] for k, v in enc.items()}  # one frame: [1, K, ...]
-            world = torch.from_numpy(f.world_from_ego).float()[None]
-            altitude = torch.from_numpy(f.altitude.astype(np.float32))[None]
+            enc, world, altitude = encode_frame(model, f)
             for s in settings:
                 K = f.num_uavs if s.uavs is None else min(s.uavs, f.num_uavs)
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
@@ -110,6 +107,14 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                          "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}
     return results
+
+
+def encode_frame(model: MCOP, f) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """One swarm frame's UAVs encoded once, as `MCOP.exchange` takes them: the encoder outputs
+    [1, K, ...], world_from_ego [1, K, 4, 4] and altitude [1, K]."""
+    enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float())
+    return ({k: v[None] for k, v in enc.items()}, torch.from_numpy(f.world_from_ego).float()[None],
+            torch.from_numpy(f.altitude.astype(np.float32))[None])
 
 
 def dmpg_variant(model: MCOP, threshold: float | None, mode: str | None):
