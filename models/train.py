@@ -42,6 +42,7 @@ class TrainConfig:
     select: str = "dmpg"  # what peers send in training: "dmpg" (request ∩ support) or "full" (every cell)
     depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
+    query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
     depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
     image_class_weight: float = LossConfig.image_class_weight  # of the image class head's, with image_classes
@@ -120,9 +121,10 @@ class SwarmTorchDataset(Dataset):
 
 
 def build_model(cfg: TrainConfig) -> MCOP:
+    grid = {} if cfg.query_downsample is None else {"query_downsample": tuple(cfg.query_downsample)}
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
-                         image_classes=cfg.image_classes)
+                         image_classes=cfg.image_classes, **grid)
     return MCOP(net)
 
 

@@ -55,6 +55,13 @@ def _unit_float(text: str) -> float:
     return v
 
 
+def _triple(text: str) -> tuple[int, int, int]:
+    parts = text.split(",")
+    if len(parts) != 3 or not all(x.strip().isdigit() and int(x) >= 1 for x in parts):
+        raise argparse.ArgumentTypeError(f"must be three whole numbers of 1 or more, X,Y,Z, got {text!r}")
+    return tuple(int(x) for x in parts)
+
+
 def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
                        description="Train the MCOP network: AdamW (peak lr: tiny 1e-3, paper 2e-4) with a cosine "
@@ -72,6 +79,9 @@ def _add_train(sub) -> None:
     p.add_argument("--depth-bins", type=non_negative_int, default=0, metavar="N",
                    help="depth-aware image attention with N depth bins, supervised by the labels' first hit along "
                         "each pixel's ray (docs/MODEL.md, \"Depth\"); 0 (default): off")
+    p.add_argument("--query-downsample", type=_triple, metavar="X,Y,Z",
+                   help="output cells per voxel query along x, y, z (default: the preset's, tiny 2,2,4); each must "
+                        "divide the output grid. 2,2,2 gives twice the tiny preset's query layers")
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
     p.add_argument("--select", default="dmpg", choices=["dmpg", "full"],
                    help="what peers send in training: dmpg (default) or full (every cell; the DMPG ablation)")
@@ -116,6 +126,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
+                         query_downsample=args.query_downsample,
                          lovasz=args.lovasz, image_classes=args.image_classes, depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,
                          threshold=args.threshold,

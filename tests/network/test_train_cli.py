@@ -137,6 +137,19 @@ def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     assert r.returncode == 2 and "amp: True in the run, False now" in r.stderr
 
 
+def test_train_with_a_finer_query_grid(tiny_bench, tmp_path):
+    out = tmp_path / "fine"
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
+            "--query-downsample", "2,2,2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.query_downsample == (2, 2, 2) and model.cfg.query_grid.shape == (32, 32, 8)
+    assert tuple(state["train"]["query_downsample"]) == (2, 2, 2)
+    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1",
+            "--resume", "--quiet")  # the preset's grid is another model
+    assert r.returncode == 2 and "query_downsample: (2, 2, 2) in the run, (2, 2, 4) now" in r.stderr
+
+
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     r = run("train", "--data", str(tmp_path), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "no index.json" in r.stderr
@@ -154,6 +167,10 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "--save-every" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-bins", "-3")
     assert r.returncode == 2 and "--depth-bins" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--query-downsample", "2,2")
+    assert r.returncode == 2 and "three whole numbers of 1 or more, X,Y,Z, got '2,2'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--query-downsample", "3,2,2")
+    assert r.returncode == 2 and "not divisible by query_downsample (3, 2, 2)" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--select", "some")
     assert r.returncode == 2 and "invalid choice: 'some'" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"))
