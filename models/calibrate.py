@@ -82,9 +82,41 @@ def objective(sets: list[Voxels], offsets: np.ndarray) -> float:
     return float(np.mean([miou_with(v, offsets) for v in sets]))
 
 
+@dataclass(frozen=True)
+class Rival:
+    """Class c at the current offsets, against the best other class per voxel: c's logit float32 [V],
+    the other class's score (logit + δ) float32 [V] and id uint8 [V], whether c is the lower id (c
+    wins a tie) [V], and each voxel's row in the confusion matrix (label · classes, uint8) [V]."""
+
+    own: np.ndarray
+    score: np.ndarray
+    label: np.ndarray
+    wins_tie: np.ndarray
+    row: np.ndarray
+
+
+def rival(v: Voxels, offsets: np.ndarray, c: int) -> Rival:
+    s = v.logits + offsets.astype(np.float32)  # [V, classes]
+    s[:, c] = -np.inf
+    label = s.argmax(1)
+    return Rival(np.ascontiguousarray(v.logits[:, c]), s[np.arange(len(s)), label], label.astype(np.uint8),
+                 c < label, v.labels * np.uint8(NUM_CLASSES))
+
+
+def miou_moving(r: Rival, c: int, offset_c: float) -> float:
+    """`miou_with` when only class c's offset differs from those `r` was taken at, and is `offset_c`:
+    the same argmax (the lower id wins a tie) on [V] arrays, about 6 times faster than on [V, classes]."""
+    s_c = r.own + np.float32(offset_c)
+    wins = (s_c > r.score) | ((s_c == r.score) & r.wins_tie)
+    pred = np.where(wins, np.uint8(c), r.label)
+    cm = np.bincount(r.row + pred, minlength=NUM_CLASSES * NUM_CLASSES).reshape(NUM_CLASSES, NUM_CLASSES)
+    return mean_iou(cm)
+
+
 def fit_offsets(sets: list[Voxels], steps: tuple[float, ...] = STEPS) -> tuple[np.ndarray, float]:
     """Coordinate ascent from δ = 0 on the mean mIoU over `sets`; δ_free stays 0. Returns δ [classes]
-    and its objective, which is never below that of δ = 0 (a move is kept only when it is better)."""
+    and its objective, which is never below that of δ = 0 (a move is kept only when it is better).
+    While class c moves the others stay, so their best score per voxel is taken once per visit."""
     offsets = np.zeros(NUM_CLASSES, np.float64)
     best = objective(sets, offsets)
     for step in steps:
@@ -94,12 +126,12 @@ def fit_offsets(sets: list[Voxels], steps: tuple[float, ...] = STEPS) -> tuple[n
             for c in range(NUM_CLASSES):
                 if c == FREE:
                     continue
+                rivals = [rival(v, offsets, c) for v in sets]
                 for k in (-4, -3, -2, -1, 1, 2, 3, 4):
-                    trial = offsets.copy()
-                    trial[c] += k * step
-                    score = objective(sets, trial)
+                    trial = offsets[c] + k * step
+                    score = float(np.mean([miou_moving(r, c, trial) for r in rivals]))
                     if score > best + 1e-9:
-                        offsets, best, improved = trial, score, True
+                        offsets[c], best, improved = trial, score, True
     return offsets, best
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from mcop_edge.models.calibrate import Voxels, apply_offsets, fit_offsets, miou_with, objective
+from mcop_edge.models.calibrate import Voxels, apply_offsets, fit_offsets, miou_moving, miou_with, objective, rival
 from mcop_edge.models.checkpoint import load_model
 from mcop_edge.models.network.config import network_config
 from mcop_edge.models.network.mcop import MCOP
@@ -55,6 +55,51 @@ def test_the_fit_finds_the_offset_and_never_loses():
     assert best > objective([noisy], np.zeros(NUM_CLASSES)) + 0.05 and offsets[FREE] == 0.0
     assert -2.0 <= offsets[BUILDING] <= -1.0
     assert np.all(np.abs(np.delete(offsets, BUILDING)) <= 0.5)
+
+
+def tied_voxels(seed: int, n: int = 3000) -> Voxels:
+    """Whole-number logits in 0..3, so that many voxels tie between classes, and labels that follow them."""
+    rng = np.random.default_rng(seed)
+    logits = rng.integers(0, 4, (n, NUM_CLASSES)).astype(np.float32)
+    labels = np.where(rng.random(n) < 0.6, logits.argmax(1), rng.integers(0, NUM_CLASSES, n))
+    return Voxels(logits, labels.astype(np.uint8))
+
+
+def test_moving_one_class_scores_as_the_full_argmax_ties_included():
+    v = tied_voxels(1)
+    offsets = np.array([0.0, 0.5, -1.0, 0.0, 1.0, -0.5, 0.25])
+    for c in range(NUM_CLASSES):
+        r = rival(v, offsets, c)
+        for shift in (-3.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0):
+            moved = offsets.copy()
+            moved[c] += shift
+            assert miou_moving(r, c, moved[c]) == miou_with(v, moved), (c, shift)
+
+
+def fit_by_argmax(sets: list[Voxels]) -> tuple[np.ndarray, float]:
+    """The coordinate ascent written out on the full argmax: what fit_offsets must reproduce exactly."""
+    offsets = np.zeros(NUM_CLASSES)
+    best = objective(sets, offsets)
+    for step in (1.0, 0.5, 0.25):
+        improved = True
+        while improved:
+            improved = False
+            for c in [c for c in range(NUM_CLASSES) if c != FREE]:
+                for k in (-4, -3, -2, -1, 1, 2, 3, 4):
+                    trial = offsets.copy()
+                    trial[c] += k * step
+                    if (score := objective(sets, trial)) > best + 1e-9:
+                        offsets, best, improved = trial, score, True
+    return offsets, best
+
+
+def test_the_fit_takes_the_same_steps_as_the_full_argmax():
+    sets = [tied_voxels(2), tied_voxels(3, 2000)]
+    for v in sets:
+        v.logits[:, BUILDING] += 1.0  # a lean for the fit to take back, ties kept (whole numbers)
+    fast, fast_best = fit_offsets(sets)
+    slow, slow_best = fit_by_argmax(sets)
+    assert np.array_equal(fast, slow) and fast_best == slow_best and np.any(fast != 0)
 
 
 def test_offsets_fold_into_the_head_bias_exactly():
