@@ -18,6 +18,12 @@ def run(*args):
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=600)
 
 
+def train_steps(bench, out, steps: int, *flags):
+    """`mcop-edge train` of a one-epoch run on the generated benchmark, stopped after `steps`."""
+    return run("train", "--data", bench["out"], "--out", str(out), "--max-steps", str(steps), "--epochs", "1",
+               *flags, "--quiet")
+
+
 def test_train_resume_and_eval(tiny_bench, tmp_path):
     out = tmp_path / "run"
     r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1", "--quiet")
@@ -95,9 +101,8 @@ def test_a_run_killed_mid_epoch_resumes_from_its_last_save_every_checkpoint(tiny
 
 def test_the_depth_and_image_class_weights_reach_the_total_loss(tiny_bench, tmp_path):
     out = tmp_path / "weights"
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
-            "--depth-bins", "8", "--image-classes", "on", "--depth-weight", "0.25", "--image-class-weight", "2",
-            "--quiet")
+    r = train_steps(tiny_bench, out, 1, "--depth-bins", "8", "--image-classes", "on", "--depth-weight", "0.25",
+                    "--image-class-weight", "2")
     assert r.returncode == 0, r.stderr
     row = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
     # LossConfig's other weights: communication 0.01, occupancy 1, perception 0.5; rows are rounded to 5 places
@@ -105,15 +110,14 @@ def test_the_depth_and_image_class_weights_reach_the_total_loss(tiny_bench, tmp_
         0.25 * row["depth"] + 2.0 * row["image_class"]
     assert abs(row["loss"] - expected) < 1e-4 and row["depth"] > 0.1
     assert json.loads((out / "train.json").read_text())["train"]["depth_weight"] == 0.25
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1",
-            "--depth-bins", "8", "--image-classes", "on", "--image-class-weight", "2", "--resume", "--quiet")
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--image-class-weight", "2",
+                    "--resume")
     assert r.returncode == 2 and "depth_weight: 0.25 in the run, 1.0 now" in r.stderr
 
 
 def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
     out = tmp_path / "full"
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
-            "--select", "full", "--quiet")
+    r = train_steps(tiny_bench, out, 1, "--select", "full")
     assert r.returncode == 0, r.stderr
     model, state = load_model(out / "model.pt")
     assert model.cfg.dmpg.mode == "full" and state["train"]["select"] == "full"
@@ -121,8 +125,7 @@ def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, 
 
 def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     out = tmp_path / "depth"
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1",
-            "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on", "--quiet")
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on")
     assert r.returncode == 0, r.stderr
     model, state = load_model(out / "model.pt")
     assert model.cfg.depth_bins == 8 and model.cfg.image_classes
@@ -132,21 +135,19 @@ def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
             "--max-frames", "1", "--quiet")
     assert r.returncode == 0, r.stderr
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "3", "--epochs", "1",
-            "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--resume", "--quiet")  # no --amp on
+    r = train_steps(tiny_bench, out, 3, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5",
+                    "--resume")  # no --amp on
     assert r.returncode == 2 and "amp: True in the run, False now" in r.stderr
 
 
 def test_train_with_a_finer_query_grid(tiny_bench, tmp_path):
     out = tmp_path / "fine"
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "1", "--epochs", "1",
-            "--query-downsample", "2,2,2", "--quiet")
+    r = train_steps(tiny_bench, out, 1, "--query-downsample", "2,2,2")
     assert r.returncode == 0, r.stderr
     model, state = load_model(out / "model.pt")
     assert model.cfg.query_downsample == (2, 2, 2) and model.cfg.query_grid.shape == (32, 32, 8)
     assert tuple(state["train"]["query_downsample"]) == (2, 2, 2)
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1",
-            "--resume", "--quiet")  # the preset's grid is another model
+    r = train_steps(tiny_bench, out, 2, "--resume")  # the preset's grid is another model
     assert r.returncode == 2 and "query_downsample: (2, 2, 2) in the run, (2, 2, 4) now" in r.stderr
 
 
