@@ -220,6 +220,7 @@ def plot(s: dict, folder: Path) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     folder.mkdir(parents=True, exist_ok=True)
     written = []
@@ -258,6 +259,10 @@ def plot(s: dict, folder: Path) -> list[Path]:
                         label=k.replace("xi=", "ξ = "))
         ax.set(xscale="log", xlabel="bytes per transmission (mean, log)", ylabel="mIoU in mask_swarm (%)",
                title="DMPG against sending everything")
+        sizes = [r["bytes"]["mean"] for r in s["selection"].values()]
+        ticks = [b for b in (256, 512, 1024, 2048, 4096, 8192, 16384) if min(sizes) / 2 <= b <= 2 * max(sizes)]
+        ax.set_xticks(ticks, [f"{b} B" if b < 1024 else f"{b // 1024} KiB" for b in ticks])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
         save(fig, "ablation_selection.png")
