@@ -146,7 +146,8 @@ def test_a_stale_pose_fails_with_the_link_up(tmp_path):
     assert check.returncode == 1, text
     assert r["mavlink"]["status"] == "ok", text  # HEARTBEAT goes on
     assert r["pose"]["status"] == "fail" and "stale" in r["pose"]["detail"], text
-    assert r["pose"]["age_s"] > 1.5
+    # the age it reports is past the limit it names; how far past depends on when the simulator started
+    assert r["pose"]["age_s"] > ServeConfig().pose_stale_s
 
 
 def test_the_budget_is_held_to_the_link_rate():
