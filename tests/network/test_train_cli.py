@@ -26,7 +26,7 @@ def train_steps(bench, out, steps: int, *flags):
 
 def test_train_resume_and_eval(tiny_bench, tmp_path):
     out = tmp_path / "run"
-    r = run("train", "--data", tiny_bench["out"], "--out", str(out), "--max-steps", "2", "--epochs", "1", "--quiet")
+    r = train_steps(tiny_bench, out, 2)
     assert r.returncode == 0, r.stderr
     assert "trained 2 steps" in r.stdout and (out / "model.pt").is_file() and (out / "last.pt").is_file()
     model, state = load_model(out / "model.pt")
