@@ -44,6 +44,7 @@ class TrainConfig:
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
+    affinity: float = 0.0  # weight of the scene-class affinity terms (losses.py); 0: off
     depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
     image_class_weight: float = LossConfig.image_class_weight  # of the image class head's, with image_classes
     amp: bool = False  # bfloat16 autocast in the forward (CPU with AMX, or CUDA); the losses stay float32
@@ -130,8 +131,9 @@ def build_model(cfg: TrainConfig) -> MCOP:
 
 # TrainConfig fields a resumed run must share with the run it continues (the schedule and batch order
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
-RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "depth_weight",
-                "image_class_weight", "amp", "wire", "wire_int8_share", "wire_trim_share", "wire_drop_share")
+RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "affinity",
+                "depth_weight", "image_class_weight", "amp", "wire", "wire_int8_share", "wire_trim_share",
+                "wire_drop_share")
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
@@ -212,8 +214,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
         torch.set_rng_state(state["torch_rng"])
     weights = class_weights(supervised_counts(data.ds, cfg.collab))
-    loss_cfg = LossConfig(class_weight=weights, lovasz_weight=cfg.lovasz, depth_weight=cfg.depth_weight,
-                          image_class_weight=cfg.image_class_weight)
+    loss_cfg = LossConfig(class_weight=weights, lovasz_weight=cfg.lovasz, affinity_weight=cfg.affinity,
+                          depth_weight=cfg.depth_weight, image_class_weight=cfg.image_class_weight)
     wire = wire_config(cfg)
     from tqdm import tqdm
 

@@ -99,6 +99,9 @@ def _add_train(sub) -> None:
                         "exported); off (default)")
     p.add_argument("--lovasz", type=_weight, default=0.0, metavar="WEIGHT",
                    help="add Lovász-softmax on the semantics with this weight (docs/MODEL.md); 0 (default): off")
+    p.add_argument("--affinity", type=_weight, default=0.0, metavar="WEIGHT",
+                   help="add scene-class affinity (each class's precision, recall and specificity, and the same "
+                        "for occupancy) with this weight (docs/MODEL.md); 0 (default): off")
     p.add_argument("--depth-weight", type=_weight, default=1.0, metavar="WEIGHT",
                    help="weight of the depth head's cross-entropy, with --depth-bins (default 1)")
     p.add_argument("--image-class-weight", type=_weight, default=0.5, metavar="WEIGHT",
@@ -126,8 +129,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
-                         query_downsample=args.query_downsample,
-                         lovasz=args.lovasz, image_classes=args.image_classes, depth_weight=args.depth_weight,
+                         query_downsample=args.query_downsample, lovasz=args.lovasz, affinity=args.affinity,
+                         image_classes=args.image_classes, depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,
                          threshold=args.threshold,
                          select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,

@@ -1,6 +1,7 @@
 """MCOP losses: focal loss on semantics inside the supervision mask (optionally with Lovász-softmax
-for the rare classes), L1 on what is transmitted (λ), BCE on the auxiliary occupancy logit (AAR)
-and on the perception map (DMPG), cross-entropy of the depth head (depth.py) when there is one.
+for the rare classes, and scene-class affinity for each class's precision), L1 on what is
+transmitted (λ), BCE on the auxiliary occupancy logit (AAR) and on the perception map (DMPG),
+cross-entropy of the depth head (depth.py) when there is one.
 
 The perception map's target is, per BEV pillar, the share of its *observable* voxels (those some
 UAV of the swarm sees, `mask_swarm`) that this UAV's cameras see (`mask_camera`). Voxels inside
@@ -33,6 +34,7 @@ class LossConfig:
     depth_weight: float = 1.0  # cross-entropy of the depth head (depth.py), when the model has one
     image_class_weight: float = 0.5  # cross-entropy of the image-plane class head (image_aux.py), if any
     lovasz_weight: float = 0.0  # Lovász-softmax on the semantics inside the supervision mask; 0: off
+    affinity_weight: float = 0.0  # scene-class affinity (semantic + geometric) inside the mask; 0: off
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float,
@@ -68,6 +70,34 @@ def lovasz_softmax(probs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         errors_sorted, order = errors.sort(descending=True)
         losses.append(errors_sorted @ lovasz_grad(fg[order]))
     return torch.stack(losses).mean() if losses else probs.sum() * 0.0
+
+
+def _affinity_terms(p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """−log precision − log recall − log specificity of soft predictions p [P] against 0/1 truth t [P]
+    (each term only where it is defined: something predicted, something true, something not true)."""
+    hit = (p * t).sum()
+    terms = []
+    if p.sum() > 0:
+        terms.append(hit / p.sum())
+    if t.sum() > 0:
+        terms.append(hit / t.sum())
+    if (1 - t).sum() > 0:
+        terms.append(((1 - p) * (1 - t)).sum() / (1 - t).sum())
+    return -torch.log(torch.stack(terms).clamp(min=1e-6)).sum() if terms else p.sum() * 0.0
+
+
+def scene_class_affinity(probs: torch.Tensor, target: torch.Tensor,
+                         free: int = FREE) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scene-class affinity (MonoScene, Cao & de Charette, CVPR 2022): probs [P, classes] (softmax),
+    target [P] long. Returns (semantic, geometric). Semantic: per class present in `target`, the
+    affinity terms of p_c against [target = c], averaged. Geometric: the same for occupied (1 − p_free)
+    against [target ≠ free]. Precision is what punishes a class smeared into free space along a ray:
+    every free voxel scored building lowers building's precision, whatever the voxel count."""
+    present = torch.unique(target).tolist()
+    sem = [_affinity_terms(probs[:, c], (target == c).to(probs.dtype)) for c in present]
+    semantic = torch.stack(sem).mean() if sem else probs.sum() * 0.0
+    geometric = _affinity_terms(1 - probs[:, free], (target != free).to(probs.dtype))
+    return semantic, geometric
 
 
 def class_weights(counts: list[int] | torch.Tensor) -> tuple[float, ...]:
@@ -117,12 +147,15 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     mask = supervision.flatten(0, 1).permute(0, 3, 2, 1)
     weight = None if cfg.class_weight is None else torch.tensor(cfg.class_weight, device=logits.device)
     seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight)
-    if cfg.lovasz_weight:
+    lovasz = affinity = None
+    if cfg.lovasz_weight or cfg.affinity_weight:
         picked = mask.flatten()
         probs = logits.softmax(1).movedim(1, -1).reshape(-1, logits.shape[1])[picked]  # [P, classes]
-        lovasz = lovasz_softmax(probs, target.flatten()[picked])
-    else:
-        lovasz = None
+        picked_target = target.flatten()[picked]  # [P]
+        if cfg.lovasz_weight:
+            lovasz = lovasz_softmax(probs, picked_target)
+        if cfg.affinity_weight:
+            affinity = torch.stack(scene_class_affinity(probs, picked_target)).sum()
     cameras = mask_camera.flatten(0, 1)
     occ_t, known = coarse_occupancy(sem, cameras | supervision.flatten(0, 1), downsample)
     occ_logits = out["occupancy_logits"].flatten(0, 1)
@@ -136,6 +169,9 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     if lovasz is not None:
         total = total + cfg.lovasz_weight * lovasz
         terms["lovasz"] = lovasz.detach()
+    if affinity is not None:
+        total = total + cfg.affinity_weight * affinity
+        terms["affinity"] = affinity.detach()
     if "depth_logits" in out:
         if depth is None:
             raise ValueError("the model has a depth head: pass the depth targets (SwarmTorchDataset(depth_max=...))")

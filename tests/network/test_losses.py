@@ -58,3 +58,42 @@ def test_lovasz_softmax_of_hard_predictions_is_one_minus_the_mean_iou_of_the_pre
     ious = [((pred == c) & (target == c)).sum() / ((pred == c) | (target == c)).sum() for c in (0, 1, 2)]
     assert float(lovasz_softmax(probs, target)) == pytest.approx(1 - float(torch.stack(ious).mean()), rel=1e-6)
     assert float(lovasz_softmax(torch.nn.functional.one_hot(target, 4).float(), target)) == 0.0
+
+
+def test_scene_class_affinity_by_hand():
+    from math import log
+
+    from mcop_edge.models.network.losses import scene_class_affinity
+
+    target = torch.tensor([0, 1, 1, 2])  # class 0 is free
+    probs = torch.tensor([[0.5, 0.5, 0.0], [0.0, 1.0, 0.0], [0.5, 0.0, 0.5], [0.0, 0.0, 1.0]])
+    # class 0: hit 0.5 of 1 predicted and 1 true; specificity (1 + 0.5 + 1) / 3
+    class0 = -log(0.5) - log(0.5) - log(2.5 / 3)
+    # class 1: hit 1 of 1.5 predicted and 2 true; specificity (0.5 + 1) / 2
+    class1 = -log(1 / 1.5) - log(1 / 2) - log(0.75)
+    # class 2: hit 1 of 1.5 predicted and 1 true; specificity (1 + 1 + 0.5) / 3
+    class2 = -log(1 / 1.5) - log(1.0) - log(2.5 / 3)
+    # occupied = 1 − p_free = 0.5, 1, 0.5, 1 against 0, 1, 1, 1: hit 2.5 of 3 and 3; specificity 0.5 / 1
+    geometric = -log(2.5 / 3) - log(2.5 / 3) - log(0.5)
+    sem, geo = scene_class_affinity(probs, target, free=0)
+    assert float(sem) == pytest.approx((class0 + class1 + class2) / 3, rel=1e-6)
+    assert float(geo) == pytest.approx(geometric, rel=1e-6)
+
+
+def test_scene_class_affinity_is_zero_when_right_and_punishes_a_class_smeared_into_free_space():
+    from math import log
+
+    from mcop_edge.models.network.losses import scene_class_affinity
+
+    target = torch.tensor([0] * 6 + [1] * 2)  # a ray: six free voxels in front of a two-voxel facade
+    right = torch.nn.functional.one_hot(target, 3).float()
+    assert [float(x) for x in scene_class_affinity(right, target, free=0)] == [0.0, 0.0]
+    smeared = right.clone()
+    smeared[4:6] = torch.tensor([0.0, 1.0, 0.0])  # the two free voxels before the facade called facade
+    sem, geo = scene_class_affinity(smeared, target, free=0)
+    # free: recall 4 / 6, precision and specificity 1; class 1: precision 2 / 4, specificity 4 / 6
+    assert float(sem) == pytest.approx((-log(4 / 6) - log(2 / 4) - log(4 / 6)) / 2, rel=1e-6)
+    assert float(geo) == pytest.approx(-log(2 / 4) - log(4 / 6), rel=1e-6)
+    # class 2, absent from the target, is not averaged; its probability still costs the others' recall
+    leaked = right * 0.9 + torch.tensor([0.0, 0.0, 0.1])
+    assert float(scene_class_affinity(leaked, target, free=0)[0]) == pytest.approx(-log(0.9), rel=1e-5)

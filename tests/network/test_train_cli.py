@@ -125,18 +125,19 @@ def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, 
 
 def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     out = tmp_path / "depth"
-    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on")
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on",
+                    "--affinity", "0.25")
     assert r.returncode == 0, r.stderr
     model, state = load_model(out / "model.pt")
     assert model.cfg.depth_bins == 8 and model.cfg.image_classes
-    assert state["train"]["lovasz"] == 0.5 and state["train"]["amp"] is True
+    assert state["train"]["lovasz"] == 0.5 and state["train"]["amp"] is True and state["train"]["affinity"] == 0.25
     rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    assert rows[-1]["depth"] > 0 and rows[-1]["lovasz"] > 0 and rows[-1]["image_class"] > 0
+    assert rows[-1]["depth"] > 0 and rows[-1]["lovasz"] > 0 and rows[-1]["image_class"] > 0 and rows[-1]["affinity"] > 0
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
             "--max-frames", "1", "--quiet")
     assert r.returncode == 0, r.stderr
     r = train_steps(tiny_bench, out, 3, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5",
-                    "--resume")  # no --amp on
+                    "--affinity", "0.25", "--resume")  # no --amp on
     assert r.returncode == 2 and "amp: True in the run, False now" in r.stderr
 
 
@@ -162,6 +163,8 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "must be 'on' or 'off', got 'yes'" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--lovasz", "-1")
     assert r.returncode == 2 and "must be a weight of 0 or more, got '-1'" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--affinity", "-0.5")
+    assert r.returncode == 2 and "must be a weight of 0 or more, got '-0.5'" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-weight", "nan")
     assert r.returncode == 2 and "must be a weight of 0 or more, got 'nan'" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--save-every", "-1")
