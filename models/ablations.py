@@ -8,8 +8,10 @@ tables (mean ± half the spread over seeds) and the plots.
 - **AAR vs conv vs avg vs none** (`--compress`), each trained with peers, DMPG at ξ = 0.8.
 - **DMPG vs sending everything**: a `--select full`-trained model against the AAR model at
   ξ = 0.6, 0.7, 0.8, 0.9 (the same weights; ξ is an inference setting), mIoU against bytes.
-- **UAV count**: the AAR model with the first 1, 2, 3 and 4 UAVs of each frame as the swarm,
-  scored inside the same `mask_swarm` (that of all four), so more UAVs can only add information.
+- **UAV count**: the AAR model in swarms of 1, 2, 3 and 4 UAVs. Every UAV of each frame is scored,
+  each in a swarm of itself and the UAVs after it (cyclically), inside the same `mask_swarm`
+  (that of all four): every point scores the same egos in the same voxels, so more UAVs can
+  only add information.
 - **Byte budget**: the AAR model with every transmission trimmed to 256 B, 512 B, 1 KiB and 2 KiB
   (the best-quality cells that fit, the daemons' rule), against no budget and against alone.
 
@@ -86,7 +88,7 @@ def settings_for(variant: str):
     if variant != "aar":
         return base
     return base + [Setting(f"xi{t}", threshold=t) for t in THRESHOLDS if t != 0.8] + \
-        [Setting(f"uavs{n}", uavs=n) for n in UAV_COUNTS if n not in (1, 4)] + \
+        [Setting(f"uavs{n}", uavs=n, every_ego=True) for n in UAV_COUNTS if n not in (1, 4)] + \
         [Setting(f"budget{b}", budget=b) for b in BUDGETS]
 
 
@@ -98,7 +100,7 @@ def score_variant(cfg: AblationConfig, run: Path, variant: str) -> dict:
     cached = run / "ablation_eval.json"
     if cached.is_file():
         saved = json.loads(cached.read_text())
-        if saved.get("max_frames") == cfg.max_frames:
+        if saved.get("max_frames") == cfg.max_frames and scored_as(saved["results"], settings_for(variant)):
             return saved["results"]
     model, _ = load_model(run / "model.pt")
     ds = open_dataset(cfg.data, split="val", fit=ModelInput.of(model.cfg))
@@ -106,6 +108,14 @@ def score_variant(cfg: AblationConfig, run: Path, variant: str) -> dict:
     results = evaluate_settings(model, ds, keys, settings_for(variant), progress=False)
     cached.write_text(json.dumps({"max_frames": cfg.max_frames, "results": results}, indent=1) + "\n")
     return results
+
+
+def scored_as(results: dict, settings: list) -> bool:
+    """Whether cached results are those of exactly these settings (a field added since reads as its default)."""
+    from .evaluate import Setting
+
+    return sorted(results) == sorted(s.name for s in settings) and \
+        all(Setting(**results[s.name]["setting"]) == s for s in settings)
 
 
 def run_all(cfg: AblationConfig, log=print) -> dict:

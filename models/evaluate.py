@@ -37,6 +37,7 @@ class Setting:
     name: str
     collaborate: bool = True
     uavs: int | None = None  # the first N UAVs of each frame are the swarm (default: all)
+    every_ego: bool = False  # with uavs: score every UAV, each in a swarm of itself and the next uavs − 1
     threshold: float | None = None  # DMPG ξ (default: the model's)
     mode: str | None = None  # "dmpg" or "full" (default: the model's)
     budget: int | None = None  # bytes per transmission, fp16; the best-quality cells that fit (wire.py)
@@ -80,21 +81,24 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
             f = ds.load(scene, frame)
             enc, world, altitude = encode_frame(model, f)
             for s in settings:
-                K = f.num_uavs if s.uavs is None else min(s.uavs, f.num_uavs)
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
-                out = model.exchange({k: v[:, :K] for k, v in enc.items()}, world[:, :K], altitude[:, :K],
-                                     s.collaborate, wire, dmpgs[s.name])
-                labels = labels_xyz(out["logits"])[0].numpy()
-                cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
                 cam, swarm, coverage, sizes = metrics[s.name]
-                for k in range(K):
-                    cam.update(labels[k], f.semantics[k], f.mask_camera[k])
-                    swarm.update(labels[k], f.semantics[k], f.mask_swarm[k])
-                    received = cells[k * (K - 1):(k + 1) * (K - 1)].any(0) if s.collaborate and K > 1 else \
-                        np.zeros(model.bev_geometry.shape, bool)
-                    coverage.update(pillar_classes(f.semantics[k], model.cfg.query_downsample),
-                                    out["support"][0, k].numpy(), received)
-                sizes += [blob_bytes(int(pair.sum()), C, grid_cells) for pair in cells]  # one per (ego, peer)
+                for uavs, scored in swarms_of(s, f.num_uavs):
+                    K = len(uavs)
+                    out = model.exchange({k: v[:, uavs] for k, v in enc.items()}, world[:, uavs], altitude[:, uavs],
+                                         s.collaborate, wire, dmpgs[s.name])
+                    labels = labels_xyz(out["logits"])[0].numpy()
+                    cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
+                    for k in scored:
+                        u = uavs[k]
+                        cam.update(labels[k], f.semantics[u], f.mask_camera[u])
+                        swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
+                        received = cells[k * (K - 1):(k + 1) * (K - 1)]  # [K-1, Y', X'] what its peers sent it
+                        coverage.update(pillar_classes(f.semantics[u], model.cfg.query_downsample),
+                                        out["support"][0, k].numpy(),
+                                        received.any(0) if s.collaborate and K > 1 else
+                                        np.zeros(model.bev_geometry.shape, bool))
+                        sizes += [blob_bytes(int(pair.sum()), C, grid_cells) for pair in received]  # one per peer
     results = {}
     for s in settings:
         cam, swarm, coverage, sizes = metrics[s.name]
@@ -107,6 +111,17 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                          "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}
     return results
+
+
+def swarms_of(s: Setting, num_uavs: int) -> list[tuple[list[int], list[int]]]:
+    """The swarms a setting runs on a frame of `num_uavs` UAVs: (the UAVs' indices, the positions in
+    that list that are scored). By default one swarm, the first `uavs` UAVs, all scored; with
+    `every_ego`, one swarm per UAV u, [u, u+1, …] cyclically, scoring u alone, so that settings with
+    different `uavs` score the same egos inside the same masks."""
+    K = num_uavs if s.uavs is None else min(s.uavs, num_uavs)
+    if not s.every_ego:
+        return [(list(range(K)), list(range(K)))]
+    return [([(u + i) % num_uavs for i in range(K)], [0]) for u in range(num_uavs)]
 
 
 def encode_frame(model: MCOP, f) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:

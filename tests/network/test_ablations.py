@@ -1,6 +1,7 @@
 """`python -m mcop_edge.models.ablations` end to end on a generated benchmark: two variants, one
 seed, two steps each; the tables and plots it writes, and its answers to bad input."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -41,3 +42,19 @@ def test_ablations_train_score_tabulate_and_plot(val_bench, tmp_path):
     assert r2.returncode == 0 and r2.stdout == r.stdout
     bad = subprocess.run([*cmd[:7], "--like", str(tmp_path / "nowhere")], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no train.json" in bad.stderr
+
+
+def test_cached_scores_count_only_for_the_same_settings():
+    from mcop_edge.models.ablations import scored_as, settings_for
+    from mcop_edge.models.evaluate import Setting
+
+    settings = settings_for("aar")
+    assert [s for s in settings if s.uavs] == [Setting("uavs2", uavs=2, every_ego=True),
+                                               Setting("uavs3", uavs=3, every_ego=True)]
+    saved = {s.name: {"setting": dataclasses.asdict(s)} for s in settings}
+    assert scored_as(saved, settings)
+    del saved["alone"]["setting"]["every_ego"]  # a cache from before the field: its default, the same setting
+    assert scored_as(saved, settings)
+    saved["uavs2"]["setting"]["every_ego"] = False  # scored the first two UAVs only: stale
+    assert not scored_as(saved, settings)
+    assert not scored_as({s.name: {"setting": dataclasses.asdict(s)} for s in settings[:-1]}, settings)

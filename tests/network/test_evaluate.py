@@ -54,3 +54,30 @@ def test_every_setting_equals_the_forward_run_on_its_own(tiny_bench):
     assert res["small"]["cv_bytes"]["p95"] <= 256 < res["together"]["cv_bytes"]["p95"]
     assert model.dmpg.cfg.threshold == 0.65  # the variants left the model's own DMPG alone
     assert dmpg_variant(model, None, None) is model.dmpg
+
+
+def test_every_ego_scores_each_uav_in_a_swarm_of_itself_and_the_next_ones(tiny_bench):
+    from mcop_edge.models.evaluate import swarms_of
+
+    assert swarms_of(Setting("p", uavs=2, every_ego=True), 4) == [([0, 1], [0]), ([1, 2], [0]), ([2, 3], [0]),
+                                                                   ([3, 0], [0])]
+    assert swarms_of(Setting("p", uavs=3), 4) == [([0, 1, 2], [0, 1, 2])]
+    assert swarms_of(Setting("p", every_ego=True), 4) == [([u, (u + 1) % 4, (u + 2) % 4, (u + 3) % 4], [0])
+                                                          for u in range(4)]
+    model = _model()
+    ds = SynthDataset(tiny_bench["out"], split="train")
+    key = ds.keys[0]
+    res = evaluate_settings(model, ds, [key], [Setting("pairs", uavs=2, every_ego=True)], progress=False)
+    f = ds.load(*key)
+    swarm, sizes = OccupancyMetrics(), []
+    for ego in range(4):
+        pick = [ego, (ego + 1) % 4]  # the ego and the UAV after it
+        args = (torch.from_numpy(f.images[pick])[None], torch.from_numpy(f.ego_to_pixel[pick]).float()[None],
+                torch.from_numpy(f.world_from_ego[pick]).float()[None],
+                torch.from_numpy(f.altitude[pick].astype(np.float32))[None])
+        with torch.no_grad():
+            out = model(*args, collaborate=True)
+        swarm.update(labels_xyz(out["logits"])[0, 0].numpy(), f.semantics[ego], f.mask_swarm[ego])
+        sizes.append(blob_bytes(int(out["transmitted_cells"][0, 0].sum()), 8, 32 * 32))  # what the peer sent the ego
+    assert res["pairs"]["in_mask_swarm"] == swarm.summary()
+    assert res["pairs"]["cv_bytes"]["transmissions"] == 4 and res["pairs"]["cv_bytes"]["mean"] == float(np.mean(sizes))
