@@ -25,6 +25,7 @@ class EvalConfig:
     checkpoint: str
     split: str = "val"
     uavs: int | None = None  # use the first N UAVs of each frame (default: all)
+    every_ego: bool = False  # score every UAV, each in a swarm of itself and the next uavs − 1 (Setting)
     threshold: float | None = None  # DMPG ξ override (default: the checkpoint's)
     select: str | None = None  # "dmpg" or "full" (every cell of the peers' grids); default: the checkpoint's
     max_frames: int | None = None
@@ -49,13 +50,15 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
-    settings = [Setting("alone", collaborate=False, uavs=cfg.uavs),
-                Setting("together", uavs=cfg.uavs, threshold=cfg.threshold, mode=cfg.select)]
+    settings = [Setting("alone", collaborate=False, uavs=cfg.uavs, every_ego=cfg.every_ego),
+                Setting("together", uavs=cfg.uavs, every_ego=cfg.every_ego, threshold=cfg.threshold,
+                        mode=cfg.select)]
     start = time.perf_counter()
     res = evaluate_settings(model, ds, keys, settings, progress)
     alone, together = res["alone"], res["together"]
     return {
         "checkpoint": cfg.checkpoint, "split": cfg.split, "frames": len(keys), "uavs": cfg.uavs,
+        "every_ego": cfg.every_ego,
         "dmpg_threshold": together["dmpg_threshold"], "dmpg_mode": together["dmpg_mode"],
         "compress": model.cfg.compress, "single_in_mask_camera": alone["in_mask_camera"],
         "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],

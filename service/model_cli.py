@@ -156,6 +156,9 @@ def _add_eval(sub) -> None:
     p.add_argument("--models", help="an exported model folder, evaluated under onnxruntime (no torch)")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
     p.add_argument("--uavs", type=positive_int, help="use the first N UAVs of each frame")
+    p.add_argument("--every-ego", action="store_true",
+                   help="score every UAV of each frame, each in a swarm of itself and the N-1 UAVs after it "
+                        "(cyclically), so that runs with different --uavs score the same egos")
     p.add_argument("--threshold", type=_unit_float, help="DMPG threshold ξ (default: the checkpoint's)")
     p.add_argument("--select", choices=["dmpg", "full"],
                    help="what peers send: dmpg (requested ∩ supported cells) or full (every cell); "
@@ -194,8 +197,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         try:
             r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split,
-                                          uavs=args.uavs, threshold=args.threshold, select=args.select,
-                                          max_frames=args.max_frames), progress=not args.quiet)
+                                          uavs=args.uavs, every_ego=args.every_ego, threshold=args.threshold,
+                                          select=args.select, max_frames=args.max_frames), progress=not args.quiet)
         except (CheckpointError, DatasetError, ValueError) as e:
             raise CliError(str(e)) from None
     for name in ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm"):
@@ -264,9 +267,11 @@ def _eval_graphs(args: argparse.Namespace) -> dict:
     from mcop_edge.service.eval_graphs import evaluate_graphs
     from mcop_edge.service.profile_input import InputError
 
-    for flag in ("uavs", "threshold", "select"):
-        if getattr(args, flag) is not None:
-            raise CliError(f"--{flag} applies to --checkpoint only (the graphs' ξ and selection are fixed at export)")
+    given = [f for f in ("uavs", "threshold", "select") if getattr(args, f) is not None] + \
+        (["every-ego"] if args.every_ego else [])
+    if given:
+        raise CliError(f"--{given[0]} applies to --checkpoint only (the graphs' ξ and selection are fixed at export, "
+                       "and they run every UAV of a frame)")
     share_thread_pool(0)  # the three graphs on one pool (docs/RESULTS.md, "Thread pools")
     try:
         return evaluate_graphs(args.models, args.data, args.split, args.max_frames, tuple(args.providers or ("cpu",)),

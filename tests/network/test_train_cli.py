@@ -52,6 +52,11 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     full = json.loads((tmp_path / "full.json").read_text())
     assert full["dmpg_mode"] == "full" and full["dmpg_threshold"] == model.cfg.dmpg.threshold
     assert full["cv_bytes"]["mean"] > figures["cv_bytes"]["mean"]  # every cell, not just the requested ones
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--uavs", "2", "--every-ego", "--json", str(tmp_path / "pairs.json"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    pairs = json.loads((tmp_path / "pairs.json").read_text())
+    assert pairs["every_ego"] and pairs["cv_bytes"]["transmissions"] == 4  # four egos, one peer each
 
 
 def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tiny_bench, tmp_path):

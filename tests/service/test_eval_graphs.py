@@ -31,6 +31,7 @@ def test_modes_refuse_each_others_flags(val_bench):
     for args, message in ((["--models", MODELS, "--checkpoint", "x.pt"], "give --checkpoint"),
                           ([], "give --checkpoint"),
                           (["--models", MODELS, "--threshold", "0.5"], "--threshold applies to --checkpoint only"),
+                          (["--models", MODELS, "--every-ego"], "--every-ego applies to --checkpoint only"),
                           (["--checkpoint", "x.pt", "--budget", "500"], "--budget apply to --models only"),
                           (["--models", MODELS, "--drop", "1.5"], "must be a share between 0 and 1")):
         r = subprocess.run(CLI + ["--data", val_bench["out"], *args], capture_output=True, text=True, timeout=120)
