@@ -41,6 +41,7 @@ class TrainConfig:
     threshold: float = 0.8  # DMPG ξ
     select: str = "dmpg"  # what peers send in training: "dmpg" (request ∩ support) or "full" (every cell)
     depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
+    depth_attention: bool = True  # with depth_bins; False: the depth head is a training target only
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
@@ -125,7 +126,7 @@ def build_model(cfg: TrainConfig) -> MCOP:
     grid = {} if cfg.query_downsample is None else {"query_downsample": tuple(cfg.query_downsample)}
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
-                         image_classes=cfg.image_classes, **grid)
+                         depth_attention=cfg.depth_attention, image_classes=cfg.image_classes, **grid)
     return MCOP(net)
 
 
@@ -254,7 +255,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 sched.step()
                 step += 1
                 row = {k: round(float(v.detach()), 5) for k, v in losses.items()}
-                if model.depth is not None:  # how far the attention trusts the depth head (network/depth.py)
+                if model.depth is not None and model.cfg.depth_attention:  # how far the attention trusts it (depth.py)
                     row["depth_sharpness"] = round(float(model.depth.sharpness.detach()), 5)
                 bar.set_postfix(loss=row["loss"], seg=row["seg"])
                 bar.update(1)

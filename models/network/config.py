@@ -32,6 +32,9 @@ class MCOPConfig:
     # stride-8 map, plus "nothing in the grid"; 0 turns it off (checkpoints from before it load so)
     depth_bins: int = 0
     depth_max: float = 120.0
+    # with depth_bins: True, the attention weighs its anchors by the depth head; False, the head is only
+    # an auxiliary target of the backbone (training only, like image_classes, and not exported)
+    depth_attention: bool = True
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
     compress: str = "aar"  # aar | avg | conv | none
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)

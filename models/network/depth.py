@@ -28,14 +28,16 @@ from torch import nn
 
 
 class DepthHead(nn.Module):
-    """Stride-8 FPN map [B·N, C, h, w] → depth logits [B·N, bins + 1, h, w] (the last: nothing in the grid)."""
+    """Stride-8 FPN map [B·N, C, h, w] → depth logits [B·N, bins + 1, h, w] (the last: nothing in the grid).
+    With `gate`, also the sharpness λ of `anchor_depth_weight`; without, the head is only a training target."""
 
-    def __init__(self, channels: int, bins: int) -> None:
+    def __init__(self, channels: int, bins: int, gate: bool = True) -> None:
         super().__init__()
         self.bins = bins
         self.net = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels),
                                  nn.ReLU(inplace=True), nn.Conv2d(channels, bins + 1, 1))
-        self.raw_sharpness = nn.Parameter(torch.tensor(-2.0))  # λ = softplus(-2) = 0.127 at the start
+        if gate:  # a parameter nothing reads would stall DistributedDataParallel
+            self.raw_sharpness = nn.Parameter(torch.tensor(-2.0))  # λ = softplus(-2) = 0.127 at the start
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.net(feat)

@@ -32,7 +32,7 @@ class MCOP(nn.Module):
         self.safe = SAFE(SAFEConfig(query_grid=q, embed_dims=cfg.embed_dims, num_heads=cfg.num_heads,
                                     num_levels=cfg.num_levels, anchors=cfg.anchors, image_points=cfg.image_points,
                                     voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims))
-        self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins) if cfg.depth_bins else None
+        self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins, cfg.depth_attention) if cfg.depth_bins else None
         self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes) if cfg.image_classes else None
         self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,
                        cfg.aar_straight_through)
@@ -57,8 +57,9 @@ class MCOP(nn.Module):
         x = (x - self.mean) / self.std
         feats = self.fpn(self.backbone(x))
         depth = None if self.depth is None else self.depth(feats[0])
-        sharpness = 1.0 if self.depth is None else self.depth.sharpness
-        occ = self.safe(feats, ego_to_pixel.float(), (W, H), depth, self.cfg.depth_max, sharpness)
+        gate = depth if self.cfg.depth_attention else None  # else the depth head only learns (a training target)
+        sharpness = 1.0 if gate is None else self.depth.sharpness
+        occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_max, sharpness)
         bev, occ_logits = self.aar(occ)
         out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
         if depth is not None:

@@ -194,3 +194,27 @@ def test_exported_encoder_of_a_depth_model_runs_in_onnxruntime_without_the_image
     with torch.no_grad():
         ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0].numpy()
     assert np.abs(occ - ref).max() / np.abs(ref).max() < 1e-4
+
+
+def test_a_depth_head_without_attention_is_a_training_target_only(tmp_path):
+    """--depth-attention off: the head learns (its logits come out of encode) but the features do not read it,
+    it has no sharpness parameter to stall DistributedDataParallel, and the exported encoder leaves it out."""
+    import onnx
+
+    from mcop_edge.export.graphs import graph_io
+    from mcop_edge.export.to_onnx import _export_graph
+
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", depth_bins=16, depth_attention=False)).eval()
+    assert not hasattr(model.depth, "raw_sharpness")
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        a = model.encode(images, _rig(1))
+        torch.nn.init.normal_(model.depth.net[3].weight, std=5.0)  # a very different depth head
+        b = model.encode(images, _rig(1))
+    assert a["depth_logits"].shape == (1, 1, 17, 16, 32)
+    assert float((a["depth_logits"] - b["depth_logits"]).abs().max()) > 1.0
+    assert torch.equal(a["occ_feat"], b["occ_feat"])
+    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
+    names = [i.name for i in onnx.load(str(tmp_path / "encoder.onnx")).graph.initializer]
+    assert not any("depth" in n for n in names)

@@ -120,6 +120,20 @@ def test_the_depth_and_image_class_weights_reach_the_total_loss(tiny_bench, tmp_
     assert r.returncode == 2 and "depth_weight: 0.25 in the run, 1.0 now" in r.stderr
 
 
+def test_train_with_the_depth_head_as_a_target_only(tiny_bench, tmp_path):
+    out = tmp_path / "depth-aux"
+    r = train_steps(tiny_bench, out, 1, "--depth-bins", "8", "--depth-attention", "off")
+    assert r.returncode == 0, r.stderr
+    model, _ = load_model(out / "model.pt")
+    assert model.cfg.depth_bins == 8 and not model.cfg.depth_attention
+    row = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
+    assert row["depth"] > 0.1 and "depth_sharpness" not in row
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--resume")  # attention on: another model
+    assert r.returncode == 2 and "depth_attention" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-attention", "maybe")
+    assert r.returncode == 2 and "--depth-attention" in r.stderr
+
+
 def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
     out = tmp_path / "full"
     r = train_steps(tiny_bench, out, 1, "--select", "full")
