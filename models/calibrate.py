@@ -28,7 +28,7 @@ from mcop_edge.runtime.classes import CLASS_NAMES, FREE, NUM_CLASSES
 from mcop_edge.runtime.miou import confusion_matrix, mean_iou
 
 from .checkpoint import load_model, save_checkpoint
-from .data.source import ModelInput, open_dataset
+from .data.source import ModelInput, open_dataset, spread
 from .evaluate import encode_frame
 from .network.mcop import MCOP
 
@@ -147,7 +147,7 @@ def calibrate(cfg: CalibrateConfig, progress: bool = True) -> dict:
         raise ValueError(f"--out {cfg.out} is the input checkpoint; write the calibrated one beside it")
     model, state = load_model(cfg.checkpoint)
     ds = open_dataset(cfg.data, split=cfg.split, fit=ModelInput.of(model.cfg))
-    keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
+    keys = spread(ds.keys, cfg.max_frames)  # over the split's scenes, not its first two or three
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
     voxels = collect(model, ds, keys, progress)
@@ -159,6 +159,7 @@ def calibrate(cfg: CalibrateConfig, progress: bool = True) -> dict:
     previous = state.get("calibration", {}).get("offsets")
     total = offsets + (np.array([previous[n] for n in CLASS_NAMES]) if previous else 0.0)
     report = {"checkpoint": cfg.checkpoint, "out": cfg.out, "split": cfg.split, "frames": len(keys),
+              "scenes": len({scene for scene, _ in keys}),
               "offsets": {n: round(float(d), 3) for n, d in zip(CLASS_NAMES, offsets)},
               "miou_before": before, "miou_after": after,
               "voxels": {name: int(v.labels.size) for name, v in voxels.items()}}

@@ -21,7 +21,7 @@ from mcop_edge.runtime import geometry as G
 from .checkpoint import config_from_dict, read_checkpoint, save_checkpoint
 from .data.augment import AugmentConfig, augment_camera
 from .data.image_targets import feature_cells, first_hit
-from .data.source import ModelInput, open_dataset
+from .data.source import ModelInput, open_dataset, spread
 from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.config import network_config
 from .network.dmpg import DMPGConfig
@@ -74,8 +74,7 @@ DEFAULT_LR = {"tiny": 1e-3, "paper": 2e-4}
 def supervised_counts(ds, collab: bool, frames: int = 100) -> list[int]:
     """Voxels per class inside the supervision mask over up to `frames` frames spread over `ds`."""
     counts = np.zeros(7, np.int64)
-    for i in np.linspace(0, len(ds) - 1, min(frames, len(ds))).astype(int):
-        scene, frame = ds.keys[i]
+    for scene, frame in spread(ds.keys, frames):
         f = ds.load(scene, frame, images=False)
         mask = f.mask_swarm if collab else f.mask_camera
         counts += np.bincount(f.semantics[mask], minlength=7)

@@ -257,8 +257,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise CliError(str(e)) from None
     print("offsets: " + ", ".join(f"{k} {v:+.2f}" for k, v in r["offsets"].items()))
     for name in ("alone", "together"):
-        print(f"{name:9s} mIoU on {r['frames']} {r['split']} frames: {r['miou_before'][name]:.2f} -> "
-              f"{r['miou_after'][name]:.2f}")
+        print(f"{name:9s} mIoU on {r['frames']} {r['split']} frames of {r['scenes']} scenes: "
+              f"{r['miou_before'][name]:.2f} -> {r['miou_after'][name]:.2f}")
     print(f"wrote {args.out}")
     if args.json:
         write_text(args.json, json.dumps(r, indent=1) + "\n")

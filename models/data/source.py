@@ -68,6 +68,14 @@ def open_dataset(path: str | Path, split: str | None = None, fit: "ModelInput | 
     return ds if fit is None or fit.matches(ds) else FittedDataset(ds, fit)
 
 
+def spread(keys: list, n: int | None) -> list:
+    """Up to `n` of `keys` evenly spaced from the first to the last (all of them for None), so that a
+    sample of a split's frames covers its scenes instead of the first two or three."""
+    if n is None or n >= len(keys):
+        return list(keys)
+    return [keys[i] for i in np.linspace(0, len(keys) - 1, n).astype(int)]
+
+
 @dataclass(frozen=True)
 class ModelInput:
     """What a model takes: every camera's image size (W, H) and its output grid."""

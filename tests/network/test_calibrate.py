@@ -11,6 +11,7 @@ import torch
 
 from mcop_edge.models.calibrate import Voxels, apply_offsets, fit_offsets, miou_moving, miou_with, objective, rival
 from mcop_edge.models.checkpoint import load_model
+from mcop_edge.models.data.source import spread
 from mcop_edge.models.network.config import network_config
 from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.runtime.classes import FREE, NUM_CLASSES
@@ -134,7 +135,8 @@ def test_calibrate_writes_a_checkpoint_that_eval_scores_as_fitted(tiny_bench, tm
     assert changed in ([], ["head.mlp.2.bias"])
     delta = (new["head.mlp.2.bias"] - old["head.mlp.2.bias"]).numpy()
     assert np.allclose(delta, list(rep["offsets"].values()), atol=1e-3)
-    assert state["calibration"]["frames"] == 1 and state["train"] == torch.load(BUNDLED, weights_only=True)["train"]
+    assert state["calibration"]["frames"] == 1 and state["calibration"]["scenes"] == 1
+    assert state["train"] == torch.load(BUNDLED, weights_only=True)["train"]
     # eval of the written checkpoint on the same frames gives the figures the fit reported
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out), "--split", "train", "--max-frames", "1",
             "--json", str(tmp_path / "eval.json"), "--quiet")
@@ -142,6 +144,13 @@ def test_calibrate_writes_a_checkpoint_that_eval_scores_as_fitted(tiny_bench, tm
     ev = json.loads((tmp_path / "eval.json").read_text())
     assert 100 * ev["single_in_mask_camera"]["miou"] == pytest.approx(after["alone"], abs=2e-3)
     assert 100 * ev["collaborative_in_mask_swarm"]["miou"] == pytest.approx(after["together"], abs=2e-3)
+
+
+def test_the_frames_are_spread_over_the_scenes():
+    keys = [(f"scene_{s:04d}", f) for s in range(4) for f in range(10)]  # a split's keys, scene by scene
+    assert spread(keys, 4) == [("scene_0000", 0), ("scene_0001", 3), ("scene_0002", 6), ("scene_0003", 9)]
+    assert len({scene for scene, _ in spread(keys, 8)}) == 4 and spread(keys, 1) == [keys[0]]
+    assert spread(keys, None) == keys and spread(keys, 99) == keys
 
 
 def test_calibrate_rejects_bad_input(tiny_bench, tmp_path):
