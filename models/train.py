@@ -44,6 +44,7 @@ class TrainConfig:
     depth_attention: bool = True  # with depth_bins; False: the depth head is a training target only
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
+    backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
     affinity: float = 0.0  # weight of the scene-class affinity terms (losses.py); 0: off
     depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
@@ -123,6 +124,8 @@ class SwarmTorchDataset(Dataset):
 
 def build_model(cfg: TrainConfig) -> MCOP:
     grid = {} if cfg.query_downsample is None else {"query_downsample": tuple(cfg.query_downsample)}
+    if cfg.backbone_width is not None:
+        grid["backbone_width"] = cfg.backbone_width
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
                          depth_attention=cfg.depth_attention, image_classes=cfg.image_classes, **grid)

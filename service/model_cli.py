@@ -82,6 +82,9 @@ def _add_train(sub) -> None:
     p.add_argument("--depth-attention", type=_on_off, default=True, metavar="on|off",
                    help="with --depth-bins: on (default), the image attention weighs its samples by the depth head; "
                         "off, the depth head is only a training target of the backbone (not exported)")
+    p.add_argument("--backbone-width", type=positive_int, metavar="N",
+                   help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
+                        "grows with it (docs/MODEL.md, \"Which lever matters\")")
     p.add_argument("--query-downsample", type=_triple, metavar="X,Y,Z",
                    help="output cells per voxel query along x, y, z (default: the preset's, tiny 2,2,4); each must "
                         "divide the output grid. 2,2,2 gives twice the tiny preset's query layers")
@@ -132,7 +135,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
-                         depth_attention=args.depth_attention,
+                         depth_attention=args.depth_attention, backbone_width=args.backbone_width,
                          query_downsample=args.query_downsample, lovasz=args.lovasz, affinity=args.affinity,
                          image_classes=args.image_classes, depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,

@@ -171,6 +171,19 @@ def test_train_with_a_finer_query_grid(tiny_bench, tmp_path):
     assert r.returncode == 2 and "query_downsample: (2, 2, 2) in the run, (2, 2, 4) now" in r.stderr
 
 
+def test_train_with_a_wider_backbone(tiny_bench, tmp_path):
+    out = tmp_path / "wide"
+    r = train_steps(tiny_bench, out, 1, "--backbone-width", "24")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.backbone_width == 24 and model.backbone.out_channels[-1] == 8 * 24
+    assert state["train"]["backbone_width"] == 24
+    r = train_steps(tiny_bench, out, 2, "--resume")  # the preset's width is another model
+    assert r.returncode == 2 and "backbone_width: 24 in the run, 16 now" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--backbone-width", "0")
+    assert r.returncode == 2 and "--backbone-width" in r.stderr
+
+
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     r = run("train", "--data", str(tmp_path), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "no index.json" in r.stderr
