@@ -123,12 +123,12 @@ class SwarmTorchDataset(Dataset):
 
 
 def build_model(cfg: TrainConfig) -> MCOP:
-    grid = {} if cfg.query_downsample is None else {"query_downsample": tuple(cfg.query_downsample)}
-    if cfg.backbone_width is not None:
-        grid["backbone_width"] = cfg.backbone_width
+    preset = {"query_downsample": None if cfg.query_downsample is None else tuple(cfg.query_downsample),
+              "backbone_width": cfg.backbone_width}
+    overrides = {k: v for k, v in preset.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
-                         depth_attention=cfg.depth_attention, image_classes=cfg.image_classes, **grid)
+                         depth_attention=cfg.depth_attention, image_classes=cfg.image_classes, **overrides)
     return MCOP(net)
 
 

@@ -144,6 +144,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                          wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,
                          lr=args.lr, batch_frames=args.batch_frames,
                          seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
+    if not args.depth_attention and not args.depth_bins:
+        raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
     if (Path(args.out) / "last.pt").exists() and not args.resume:
         raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "
                        "or choose another --out")

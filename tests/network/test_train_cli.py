@@ -132,6 +132,8 @@ def test_train_with_the_depth_head_as_a_target_only(tiny_bench, tmp_path):
     assert r.returncode == 2 and "depth_attention" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-attention", "maybe")
     assert r.returncode == 2 and "--depth-attention" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-attention", "off")
+    assert r.returncode == 2 and "pass --depth-bins N with it" in r.stderr and not (tmp_path / "x").exists()
 
 
 def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
