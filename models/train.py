@@ -123,9 +123,9 @@ class SwarmTorchDataset(Dataset):
 
 
 def build_model(cfg: TrainConfig) -> MCOP:
-    preset = {"query_downsample": None if cfg.query_downsample is None else tuple(cfg.query_downsample),
+    chosen = {"query_downsample": None if cfg.query_downsample is None else tuple(cfg.query_downsample),
               "backbone_width": cfg.backbone_width}
-    overrides = {k: v for k, v in preset.items() if v is not None}  # None: the preset's
+    overrides = {k: v for k, v in chosen.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
                          depth_attention=cfg.depth_attention, image_classes=cfg.image_classes, **overrides)

@@ -133,6 +133,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     tr = need_extra("mcop_edge.models.train", "train")
     from mcop_edge.models.data.reader import DatasetError
 
+    if not args.depth_attention and not args.depth_bins:
+        raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, backbone_width=args.backbone_width,
@@ -144,8 +146,6 @@ def cmd_train(args: argparse.Namespace) -> int:
                          wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,
                          lr=args.lr, batch_frames=args.batch_frames,
                          seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
-    if not args.depth_attention and not args.depth_bins:
-        raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
     if (Path(args.out) / "last.pt").exists() and not args.resume:
         raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "
                        "or choose another --out")
