@@ -173,6 +173,10 @@ def _add_eval(sub) -> None:
                    help="what peers send: dmpg (requested ∩ supported cells) or full (every cell); "
                         "default: the checkpoint's")
     p.add_argument("--max-frames", type=positive_int)
+    p.add_argument("--errors", action="store_true",
+                   help="also say where the errors lie, alone inside mask_camera: per class, the false positives' "
+                        "distance to the nearest true voxel, the share on a camera ray in front of one, and "
+                        "precision and recall per height level (docs/MODEL.md, \"Where the errors lie\")")
     p.add_argument("--providers", nargs="+", metavar="EP", help="with --models: cpu (default) or openvino")
     p.add_argument("--openvino-precision", choices=OPENVINO_PRECISIONS,
                    help="with --providers openvino: the CPU device's inference precision (default f32)")
@@ -195,6 +199,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             if getattr(args, k) is not None]
     if args.checkpoint and link:
         raise CliError(f"{', '.join(link)} apply to --models only")
+    if args.models and args.errors:
+        raise CliError("--errors applies to --checkpoint only")
     if args.json:
         check_writable_file(args.json)
     if args.models:
@@ -207,7 +213,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         try:
             r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split,
                                           uavs=args.uavs, every_ego=args.every_ego, threshold=args.threshold,
-                                          select=args.select, max_frames=args.max_frames), progress=not args.quiet)
+                                          select=args.select, max_frames=args.max_frames, errors=args.errors),
+                            progress=not args.quiet)
         except (CheckpointError, DatasetError, ValueError) as e:
             raise CliError(str(e)) from None
     for name in ("single_in_mask_camera", "single_in_mask_swarm", "collaborative_in_mask_swarm"):
@@ -221,12 +228,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.json:
             write_text(args.json, json.dumps(r, indent=1) + "\n")
         return 0
+    if args.errors:
+        _print_errors(r["errors_alone_in_mask_camera"])
     cv = r["cv_bytes"]
     print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
           f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
     if args.json:
         write_text(args.json, json.dumps(r, indent=1) + "\n")
     return 0
+
+
+def _print_errors(errors: dict) -> None:
+    print("false positives alone in mask_camera: count, share within 1 / 3 / 7 voxels of a true voxel of the "
+          "class, share in front of one on a camera ray")
+    for name, e in errors.items():
+        shares = [e[k] for k in ("within_1", "within_3", "within_7", "in_front_on_ray")]
+        cells = "  ".join("   n/a" if v is None else f"{100 * v:5.1f}%" for v in shares)
+        print(f"  {name:11s} {e['false_positives']:>9d}  {cells}")
 
 
 def _add_calibrate(sub) -> None:

@@ -57,6 +57,20 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     assert r.returncode == 0, r.stderr
     pairs = json.loads((tmp_path / "pairs.json").read_text())
     assert pairs["every_ego"] and pairs["cv_bytes"]["transmissions"] == 4  # four egos, one peer each
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--errors", "--json", str(tmp_path / "errors.json"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    with_errors = json.loads((tmp_path / "errors.json").read_text())
+    errors = with_errors["errors_alone_in_mask_camera"]
+    assert "false positives alone in mask_camera" in r.stdout and "building" in r.stdout
+    heights = model.cfg.output_grid.shape[2]
+    assert set(errors) == {"others", "ground", "building", "vegetation", "vehicle", "road"}
+    assert all(len(e["precision_per_height"]) == heights for e in errors.values())
+    for name, e in errors.items():  # a class never predicted has no precision, at any height
+        never = with_errors["single_in_mask_camera"]["precision"][name] is None
+        assert never == all(p is None for p in e["precision_per_height"]), name
+        assert never <= (e["false_positives"] == 0), name
+    assert "errors_alone_in_mask_camera" not in figures  # only when asked
 
 
 def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tiny_bench, tmp_path):
@@ -215,6 +229,8 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "not found" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"), "--split", "val")
     assert r.returncode == 2
+    r = run("eval", "--data", tiny_bench["out"], "--models", str(tmp_path), "--errors")
+    assert r.returncode == 2 and "--errors applies to --checkpoint only" in r.stderr
 
 
 @pytest.mark.slow
