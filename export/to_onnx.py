@@ -189,7 +189,7 @@ def _simplify(path: Path) -> None:
 def _metadata(model: MCOP, cfg: ExportConfig, val) -> dict:
     c = model.cfg
     q = c.query_grid
-    names = list(val.index.get("cameras", [])) if val is not None else []
+    names = list(val.camera_names) if val is not None else []  # every reader has them, fitted or not
     if len(names) != c.num_cameras:
         names = [f"cam{i}" for i in range(c.num_cameras)]
     return {

@@ -45,6 +45,7 @@ class TrainConfig:
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
+    image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
     affinity: float = 0.0  # weight of the scene-class affinity terms (losses.py); 0: off
     depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
@@ -124,7 +125,8 @@ class SwarmTorchDataset(Dataset):
 
 def build_model(cfg: TrainConfig) -> MCOP:
     chosen = {"query_downsample": None if cfg.query_downsample is None else tuple(cfg.query_downsample),
-              "backbone_width": cfg.backbone_width}
+              "backbone_width": cfg.backbone_width,
+              "image_size": None if cfg.image_size is None else tuple(cfg.image_size)}
     overrides = {k: v for k, v in chosen.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,

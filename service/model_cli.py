@@ -55,11 +55,18 @@ def _unit_float(text: str) -> float:
     return v
 
 
-def _triple(text: str) -> tuple[int, int, int]:
-    parts = text.split(",")
-    if len(parts) != 3 or not all(x.strip().isdigit() and int(x) >= 1 for x in parts):
-        raise argparse.ArgumentTypeError(f"must be three whole numbers of 1 or more, X,Y,Z, got {text!r}")
-    return tuple(int(x) for x in parts)
+def _whole_numbers(layout: str, least: int = 1):
+    """An argparse type: len(layout.split(",")) whole numbers of at least `least`, as a tuple."""
+    n = len(layout.split(","))
+
+    def parse(text: str) -> tuple[int, ...]:
+        parts = text.split(",")
+        if len(parts) != n or not all(x.strip().isdigit() and int(x) >= least for x in parts):
+            raise argparse.ArgumentTypeError(f"must be {['two', 'three'][n - 2]} whole numbers of {least} or more, "
+                                             f"{layout}, got {text!r}")
+        return tuple(int(x) for x in parts)
+
+    return parse
 
 
 def _add_train(sub) -> None:
@@ -85,7 +92,10 @@ def _add_train(sub) -> None:
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
-    p.add_argument("--query-downsample", type=_triple, metavar="X,Y,Z",
+    p.add_argument("--image-size", type=_whole_numbers("W,H", least=32), metavar="W,H",
+                   help="the model's camera image size (default: the preset's, tiny 256,128); frames of another "
+                        "size are resized to cover it and centre-cropped, the intrinsics with them")
+    p.add_argument("--query-downsample", type=_whole_numbers("X,Y,Z"), metavar="X,Y,Z",
                    help="output cells per voxel query along x, y, z (default: the preset's, tiny 2,2,4); each must "
                         "divide the output grid. 2,2,2 gives twice the tiny preset's query layers")
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
@@ -138,7 +148,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, backbone_width=args.backbone_width,
-                         query_downsample=args.query_downsample, lovasz=args.lovasz, affinity=args.affinity,
+                         query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
+                         affinity=args.affinity,
                          image_classes=args.image_classes, depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,
                          threshold=args.threshold,

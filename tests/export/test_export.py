@@ -99,6 +99,19 @@ def test_manifest_matches_the_graphs(exported):
     assert enc[0] == {"name": "images", "dtype": "uint8", "shape": [1, 128, 256, 3]}
 
 
+def test_manifest_names_the_cameras_of_a_dataset_fitted_to_another_image_size(checkpoint, val_bench):
+    """A model of another image size reads the data through FittedDataset, as real datasets are read:
+    the manifest still takes the dataset's camera names (it once read a synth-only index)."""
+    from mcop_edge.export.to_onnx import _metadata
+    from mcop_edge.models.data.source import ModelInput, open_dataset
+
+    model, _ = load_model(checkpoint)
+    fitted = open_dataset(val_bench["out"], split="val", fit=ModelInput((320, 160), model.cfg.output_grid))
+    assert type(fitted).__name__ == "FittedDataset"
+    meta = _metadata(model, ExportConfig(checkpoint=str(checkpoint), out="unused"), fitted)
+    assert meta["cameras"]["names"] == ["front"]
+
+
 def test_parity_report_within_tolerance(exported):
     _, manifest = exported
     p = manifest["parity"]

@@ -187,6 +187,18 @@ def test_train_with_a_finer_query_grid(tiny_bench, tmp_path):
     assert r.returncode == 2 and "query_downsample: (2, 2, 2) in the run, (2, 2, 4) now" in r.stderr
 
 
+def test_train_with_another_image_size(tiny_bench, tmp_path):
+    out = tmp_path / "large"
+    r = train_steps(tiny_bench, out, 1, "--image-size", "320,160", "--image-classes", "on")
+    assert r.returncode == 0, r.stderr  # the 256 × 128 frames are resized to cover 320 × 160
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.image_size == (320, 160) and tuple(state["train"]["image_size"]) == (320, 160)
+    r = train_steps(tiny_bench, out, 2, "--image-classes", "on", "--resume")  # the preset's size is another model
+    assert r.returncode == 2 and "image_size: (320, 160) in the run, (256, 128) now" in r.stderr
+    r = train_steps(tiny_bench, out, 1, "--image-size", "16,16")
+    assert r.returncode == 2 and "must be two whole numbers of 32 or more, W,H, got '16,16'" in r.stderr
+
+
 def test_train_with_a_wider_backbone(tiny_bench, tmp_path):
     out = tmp_path / "wide"
     r = train_steps(tiny_bench, out, 1, "--backbone-width", "24")
