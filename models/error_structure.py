@@ -47,7 +47,7 @@ def in_front_of(voxels: np.ndarray, target: np.ndarray, camera: np.ndarray, grid
     if len(voxels) == 0:
         return np.zeros(0, bool)
     step = 0.5 * min(grid.voxel_size)
-    centres = grid.lower + (voxels + 0.5) * np.asarray(grid.voxel_size)  # [N, 3] ego metres
+    centres = grid.centers()[tuple(voxels.T)]  # [N, 3] ego metres
     direction = centres - camera
     direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
     hit = np.zeros(len(voxels), bool)
@@ -74,17 +74,18 @@ class ErrorStructure:
         centres in its ego frame (metres [N, 3]; a voxel is on a ray when it is on any camera's). The
         distances look at every true voxel, masked or not."""
         for c in SEMANTIC_IDS:
-            p, g = (pred == c) & mask, (gt == c) & mask
+            true = gt == c  # every true voxel of the class, masked or not
+            p, g = (pred == c) & mask, true & mask
             self.per_height[c] += np.stack([p.sum((0, 1)), g.sum((0, 1)), (p & g).sum((0, 1))])
-            fp = p & (gt != c)
+            fp = p & ~true
             n = int(fp.sum())
             if not n:
                 continue
             self.false_positives[c] += n
-            d = distance_to(gt == c, NEAR[-1])[fp]
+            d = distance_to(true, NEAR[-1])[fp]
             self.within[c] += [(d <= r).sum() for r in NEAR]
             voxels = np.argwhere(fp)  # [n, 3]
-            self.on_ray[c] += int(np.any([in_front_of(voxels, gt == c, cam, grid) for cam in cameras], axis=0).sum())
+            self.on_ray[c] += int(np.any([in_front_of(voxels, true, cam, grid) for cam in cameras], axis=0).sum())
 
     def summary(self) -> dict:
         def share(a, b):
