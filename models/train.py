@@ -8,6 +8,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,6 +182,11 @@ def cosine(steps: int):
     return lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps))
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (oneDNN's check: AVX512-BF16 or AMX), so autocast pays off."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
@@ -191,6 +197,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
 
+    if cfg.amp and device.type == "cpu" and not cpu_has_bf16():
+        print("warning: --amp on, but this CPU has no native bfloat16 (AVX512-BF16 or AMX): autocast emulates it "
+              "and steps are several times slower than float32 (5.4x on a 2-core AMD EPYC); use --amp off",
+              file=sys.stderr)
     model = build_model(cfg).to(device)
     data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed,
                              ModelInput.of(model.cfg),

@@ -66,3 +66,17 @@ def _int_at_least(minimum: int, what: str):
 
 positive_int = _int_at_least(1, "positive")
 non_negative_int = _int_at_least(0, "non-negative")
+
+
+def whole_numbers(layout: str, least: int = 1):
+    """An argparse type: len(layout.split(",")) whole numbers of at least `least`, as a tuple."""
+    n = len(layout.split(","))
+
+    def parse(text: str) -> tuple[int, ...]:
+        parts = text.split(",")
+        if len(parts) != n or not all(x.strip().isdigit() and int(x) >= least for x in parts):
+            raise argparse.ArgumentTypeError(f"must be {['two', 'three'][n - 2]} whole numbers of {least} or more, "
+                                             f"{layout}, got {text!r}")
+        return tuple(int(x) for x in parts)
+
+    return parse

@@ -9,7 +9,15 @@ import json
 import os
 from pathlib import Path
 
-from .cli_util import CliError, check_writable_file, need_extra, non_negative_int, positive_int, write_text
+from .cli_util import (
+    CliError,
+    check_writable_file,
+    need_extra,
+    non_negative_int,
+    positive_int,
+    whole_numbers,
+    write_text,
+)
 
 
 def add_parsers(sub) -> None:
@@ -33,6 +41,10 @@ def _add_synth(sub) -> None:
     p.add_argument("--workers", type=positive_int, default=min(os.cpu_count() or 1, 8),
                    help="worker processes (default: the number of cores, at most 8)")
     p.add_argument("--image-format", choices=["jpg", "png"], help="image files (default: the preset's, jpg)")
+    p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
+                   help="every camera's image size in pixels, 32 to 4096 a side (default: the preset's, tiny 256,128 "
+                        "oblique and 256,144 five); the field of view stays, so a larger image sees the same scene "
+                        "finer. Labels do not change")
     p.add_argument("--overwrite", action="store_true", help="replace an existing benchmark folder")
     p.add_argument("--preview", action="store_true", help="also write OUT/preview.png (a contact sheet)")
     p.add_argument("--json", metavar="FILE", help="write the timing figures as JSON")
@@ -44,7 +56,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     gen = need_extra("mcop_edge.models.data.synth.generate", "synth")
     cfg = gen.SynthConfig(out=args.out, preset=args.preset, scenes=args.scenes, frames=args.frames, uavs=args.uavs,
                           rig=args.rig, seed=args.seed, workers=args.workers, image_format=args.image_format,
-                          overwrite=args.overwrite)
+                          overwrite=args.overwrite, image_size=args.image_size)
     if args.json:
         check_writable_file(args.json)
     try:

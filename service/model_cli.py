@@ -9,7 +9,16 @@ from pathlib import Path
 
 from mcop_edge.runtime.providers import OPENVINO_PRECISIONS
 
-from .cli_util import PROG, CliError, check_writable_file, need_extra, non_negative_int, positive_int, write_text
+from .cli_util import (
+    PROG,
+    CliError,
+    check_writable_file,
+    need_extra,
+    non_negative_int,
+    positive_int,
+    whole_numbers,
+    write_text,
+)
 
 
 def add_parsers(sub) -> None:
@@ -55,20 +64,6 @@ def _unit_float(text: str) -> float:
     return v
 
 
-def _whole_numbers(layout: str, least: int = 1):
-    """An argparse type: len(layout.split(",")) whole numbers of at least `least`, as a tuple."""
-    n = len(layout.split(","))
-
-    def parse(text: str) -> tuple[int, ...]:
-        parts = text.split(",")
-        if len(parts) != n or not all(x.strip().isdigit() and int(x) >= least for x in parts):
-            raise argparse.ArgumentTypeError(f"must be {['two', 'three'][n - 2]} whole numbers of {least} or more, "
-                                             f"{layout}, got {text!r}")
-        return tuple(int(x) for x in parts)
-
-    return parse
-
-
 def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train MCOP on a benchmark (needs the train extra)",
                        description="Train the MCOP network: AdamW (peak lr: tiny 1e-3, paper 2e-4) with a cosine "
@@ -92,10 +87,10 @@ def _add_train(sub) -> None:
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
-    p.add_argument("--image-size", type=_whole_numbers("W,H", least=32), metavar="W,H",
+    p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
                    help="the model's camera image size (default: the preset's, tiny 256,128); frames of another "
                         "size are resized to cover it and centre-cropped, the intrinsics with them")
-    p.add_argument("--query-downsample", type=_whole_numbers("X,Y,Z"), metavar="X,Y,Z",
+    p.add_argument("--query-downsample", type=whole_numbers("X,Y,Z"), metavar="X,Y,Z",
                    help="output cells per voxel query along x, y, z (default: the preset's, tiny 2,2,4); each must "
                         "divide the output grid. 2,2,2 gives twice the tiny preset's query layers")
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
@@ -123,8 +118,9 @@ def _add_train(sub) -> None:
     p.add_argument("--image-class-weight", type=_weight, default=0.5, metavar="WEIGHT",
                    help="weight of the image class head's cross-entropy, with --image-classes on (default 0.5)")
     p.add_argument("--amp", type=_on_off, default=False, metavar="on|off",
-                   help="bfloat16 autocast in the forward (1.4x faster steps on a CPU with AMX; the losses, the "
-                        "anchors' projection and the BEV warp stay float32); off (default)")
+                   help="bfloat16 autocast in the forward (1.4x faster steps on a CPU with AMX, 5.4x slower on one "
+                        "without native bfloat16, which gets a warning; the losses, the anchors' projection and "
+                        "the BEV warp stay float32); off (default)")
     p.add_argument("--epochs", type=positive_int, default=6)
     p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
     p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")

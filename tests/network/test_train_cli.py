@@ -163,6 +163,8 @@ def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on",
                     "--affinity", "0.25")
     assert r.returncode == 0, r.stderr
+    # the warning says so exactly where autocast would be emulated (this CPU's own oneDNN check)
+    assert ("no native bfloat16" in r.stderr) == (not torch.ops.mkldnn._is_mkldnn_bf16_supported())
     model, state = load_model(out / "model.pt")
     assert model.cfg.depth_bins == 8 and model.cfg.image_classes
     assert state["train"]["lovasz"] == 0.5 and state["train"]["amp"] is True and state["train"]["affinity"] == 0.25

@@ -32,6 +32,9 @@ def listing(root: Path) -> list[str]:
     (["--uavs", "40"], "--uavs must be at most 16"),
     (["--rig", "seven"], "invalid choice: 'seven'"),
     (["--json", "TMP"], "is a folder; give a file name"),
+    (["--image-size", "256"], "--image-size: must be two whole numbers of 32 or more, W,H, got '256'"),
+    (["--image-size", "16,16"], "--image-size: must be two whole numbers of 32 or more"),
+    (["--image-size", "5000,128"], "--image-size must be two whole numbers W,H of 32 to 4096 pixels"),
 ])
 def test_bad_arguments_give_a_clear_error_and_write_nothing(tmp_path, args, message):
     args = [a.replace("TMP", str(tmp_path)) for a in args]
@@ -84,6 +87,29 @@ def test_synth_then_overwrite_then_view(tmp_path):
     r = run("view", str(tmp_path))
     assert r.returncode == 2 and "no index.json" in r.stderr
     assert [p.name for p in tmp_path.iterdir() if "partial" in p.name] == []
+
+
+def test_image_size_renders_the_same_scene_at_another_size(tmp_path):
+    from mcop_edge.models.data.source import open_dataset
+
+    runs = {}
+    for name, extra in (("preset", []), ("wide", ["--image-size", "96,40"])):
+        r = run("synth", "--out", str(tmp_path / name), "--scenes", "1", "--frames", "1", "--workers", "1",
+                "--quiet", *extra)
+        assert r.returncode == 0, r.stderr
+        runs[name] = open_dataset(tmp_path / name)
+    wide, preset = runs["wide"], runs["preset"]
+    assert wide.image_size == (96, 40) and preset.image_size == (256, 128)
+    image = cv2.imread(str(tmp_path / "wide/scenes/scene_0000/frame_000/uav_0/front.jpg"))
+    assert image.shape == (40, 96, 3)
+    a, b = wide[0], preset[0]
+    assert a.images.shape[-3:-1] == (40, 96)
+    # the same horizontal field of view: the focal length scales with the width (square pixels)
+    fx_wide, fx_preset = a.intrinsics[0, 0, 0, 0], b.intrinsics[0, 0, 0, 0]
+    assert abs(fx_wide / fx_preset - 96 / 256) < 1e-6
+    assert abs(a.intrinsics[0, 0, 0, 2] - 47.5) < 1e-6 and abs(a.intrinsics[0, 0, 1, 2] - 19.5) < 1e-6  # centred
+    # the same town and flight: labels of the ego grid are those of the preset's size
+    assert (a.semantics == b.semantics).all()
 
 
 @pytest.mark.parametrize("workers", ["1", "2"])

@@ -15,7 +15,7 @@ import time
 import zipfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -26,13 +26,14 @@ from mcop_edge.runtime.classes import CLASS_COLORS_RGB, CLASS_NAMES, FREE, NUM_C
 
 from . import GENERATOR_NAME, GENERATOR_VERSION
 from .labels import DepthView, observed, semantics
-from .presets import RIGS, get_preset
+from .presets import RIGS, SynthPreset, get_preset
 from .render import draw_lighting, render
 from .swarm import calibrate, rig_cameras, swarm_poses
 from .town import Town, TownBuilder
 
 INDEX_FILE = "index.json"
 MAX_ATTEMPTS = 8  # redraws of a scene whose labels miss a class
+MIN_IMAGE_SIDE, MAX_IMAGE_SIDE = 32, 4096  # pixels of --image-size
 
 
 class SynthError(ValueError):
@@ -53,6 +54,7 @@ class SynthConfig:
     workers: int = 1
     image_format: str | None = None  # jpg or png; default: the preset's
     overwrite: bool = False
+    image_size: tuple[int, int] | None = None  # (width, height) of every camera; default: the preset's for the rig
 
     def resolved(self) -> "SynthConfig":
         """Validate every field and fill defaults from the preset; raises SynthError."""
@@ -79,8 +81,18 @@ class SynthConfig:
         fmt = self.image_format or p.image_format
         if fmt not in ("jpg", "png"):
             raise SynthError(f"--image-format must be 'jpg' or 'png', got {fmt!r}")
+        size = p.image_size[self.rig] if self.image_size is None else self.image_size
+        if not (isinstance(size, (tuple, list)) and len(size) == 2
+                and all(isinstance(v, int) and MIN_IMAGE_SIDE <= v <= MAX_IMAGE_SIDE for v in size)):
+            raise SynthError(f"--image-size must be two whole numbers W,H of {MIN_IMAGE_SIDE} to {MAX_IMAGE_SIDE} "
+                             f"pixels, got {size!r}")
         return SynthConfig(self.out, self.preset, vals["scenes"], vals["frames"], vals["uavs"], self.rig, self.seed,
-                           self.workers, fmt, self.overwrite)
+                           self.workers, fmt, self.overwrite, tuple(size))
+
+    def spec(self) -> SynthPreset:
+        """The preset this run renders with: the named one, with --image-size for the run's rig."""
+        p = get_preset(self.preset)
+        return p if self.image_size is None else replace(p, image_size={**p.image_size, self.rig: self.image_size})
 
 
 def split_of(scene: int) -> str:
@@ -109,7 +121,7 @@ def _matrix(a: np.ndarray) -> list:
 
 def generate_scene(cfg: SynthConfig, scene: int, root: Path) -> dict:
     """Generate scene `scene` into root/scenes/scene_NNNN and return its index entry."""
-    preset = get_preset(cfg.preset)
+    preset = cfg.spec()
     for attempt in range(MAX_ATTEMPTS):
         entry = _try_scene(cfg, preset, scene, attempt, root)
         if entry is not None:
@@ -253,7 +265,7 @@ def generate(cfg: SynthConfig, progress: bool = True) -> dict:
     """Run the generator; returns the index written to OUT/index.json plus timing figures."""
     cfg = cfg.resolved()
     out = _check_output(cfg)
-    preset = get_preset(cfg.preset)
+    preset = cfg.spec()
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     start = time.perf_counter()
     _warm_up()
