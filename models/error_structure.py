@@ -1,13 +1,15 @@
 """Where a model's errors lie (`mcop-edge eval --errors`), for one UAV alone inside its
-`mask_camera`: per class, how far its false positives are from the nearest true voxel of the
-class, how many of them sit on a camera ray in front of one (the smear towards the camera), and
-precision and recall per height level. IoU says how much is wrong; this says where."""
+`mask_camera`, and alone and with its peers inside `mask_swarm`: per class, how far its false
+positives are from the nearest true voxel of the class, how many of them sit on a camera ray in
+front of one (the smear towards the camera), and precision and recall per height level. IoU says
+how much is wrong; this says where."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from mcop_edge.runtime.classes import CLASS_NAMES, SEMANTIC_IDS
+from mcop_edge.runtime.geometry import invert_rigid
 from mcop_edge.runtime.grid import EgoGrid
 
 NEAR = (1, 3, 7)  # Chebyshev distances (voxels) the false positives are counted within
@@ -40,6 +42,14 @@ def distance_to(mask: np.ndarray, limit: int) -> np.ndarray:
     return d
 
 
+def camera_centres(cam_from_ego: np.ndarray, world_from_ego: np.ndarray, ego: int, uavs: list[int]) -> np.ndarray:
+    """The centres of the cameras of `uavs` in the ego frame of UAV `ego` (metres [len(uavs) · N, 3]),
+    from one frame's cam_from_ego [K, N, 4, 4] and world_from_ego [K, 4, 4]."""
+    ego_from_world = invert_rigid(world_from_ego[ego])
+    return np.array([(ego_from_world @ world_from_ego[j] @ invert_rigid(T))[:3, 3]
+                     for j in uavs for T in cam_from_ego[j]])
+
+
 def in_front_of(voxels: np.ndarray, target: np.ndarray, camera: np.ndarray, grid: EgoGrid,
                 reach: int = RAY_REACH) -> np.ndarray:
     """bool [N]: whether the ray from `camera` (ego metres [3]) through each voxel centre (indices
@@ -70,9 +80,10 @@ class ErrorStructure:
         self.per_height = np.zeros((C, 3, depth), np.int64)  # [C, (predicted, true, both), Z]
 
     def update(self, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, cameras: np.ndarray, grid: EgoGrid) -> None:
-        """One UAV: labels uint8 [X, Y, Z] predicted and true, its mask_camera bool [X, Y, Z], its cameras'
-        centres in its ego frame (metres [N, 3]; a voxel is on a ray when it is on any camera's). The
-        distances look at every true voxel, masked or not."""
+        """One UAV: labels uint8 [X, Y, Z] predicted and true, the mask scored in (mask_camera or
+        mask_swarm, bool [X, Y, Z]), and the centres of the cameras that see it in its ego frame (metres
+        [N, 3]; a voxel is on a ray when it is on any camera's). The distances look at every true voxel,
+        masked or not."""
         for c in SEMANTIC_IDS:
             true = gt == c  # every true voxel of the class, masked or not
             p, g = (pred == c) & mask, true & mask

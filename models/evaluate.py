@@ -11,13 +11,12 @@ import numpy as np
 import torch
 
 from mcop_edge.runtime.blob_size import blob_bytes
-from mcop_edge.runtime.geometry import invert_rigid
 from mcop_edge.runtime.miou import OccupancyMetrics
 
 from .checkpoint import load_model
 from .coverage import PillarCoverage, pillar_classes
 from .data.source import ModelInput, open_dataset
-from .error_structure import ErrorStructure
+from .error_structure import ErrorStructure, camera_centres
 from .network.mcop import MCOP, labels_xyz
 
 
@@ -31,7 +30,7 @@ class EvalConfig:
     threshold: float | None = None  # DMPG ξ override (default: the checkpoint's)
     select: str | None = None  # "dmpg" or "full" (every cell of the peers' grids); default: the checkpoint's
     max_frames: int | None = None
-    errors: bool = False  # where the errors lie, alone inside mask_camera (error_structure.py)
+    errors: bool = False  # where the errors lie, alone and with peers (error_structure.py)
 
 
 @dataclass(frozen=True)
@@ -45,7 +44,7 @@ class Setting:
     threshold: float | None = None  # DMPG ξ (default: the model's)
     mode: str | None = None  # "dmpg" or "full" (default: the model's)
     budget: int | None = None  # bytes per transmission, fp16; the best-quality cells that fit (wire.py)
-    errors: bool = False  # inside mask_camera, where the errors lie (error_structure.py)
+    errors: bool = False  # where the errors lie inside mask_camera and mask_swarm (error_structure.py)
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
@@ -56,7 +55,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
     settings = [Setting("alone", collaborate=False, uavs=cfg.uavs, every_ego=cfg.every_ego, errors=cfg.errors),
                 Setting("together", uavs=cfg.uavs, every_ego=cfg.every_ego, threshold=cfg.threshold,
-                        mode=cfg.select)]
+                        mode=cfg.select, errors=cfg.errors)]
     start = time.perf_counter()
     res = evaluate_settings(model, ds, keys, settings, progress)
     alone, together = res["alone"], res["together"]
@@ -67,7 +66,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "compress": model.cfg.compress, "single_in_mask_camera": alone["in_mask_camera"],
         "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],
         "pillar_coverage": together["pillar_coverage"], "cv_bytes": together["cv_bytes"],
-        **({"errors_alone_in_mask_camera": alone["errors"]} if cfg.errors else {}),
+        **({"errors_alone_in_mask_camera": alone["errors"]["in_mask_camera"],
+            "errors_alone_in_mask_swarm": alone["errors"]["in_mask_swarm"],
+            "errors_collaborative_in_mask_swarm": together["errors"]["in_mask_swarm"]} if cfg.errors else {}),
         "seconds": round(time.perf_counter() - start, 1),
     }
 
@@ -82,7 +83,9 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
 
     dmpgs = {s.name: dmpg_variant(model, s.threshold, s.mode) for s in settings}
     metrics = {s.name: (OccupancyMetrics(), OccupancyMetrics(), PillarCoverage(), []) for s in settings}
-    errors = {s.name: ErrorStructure(model.cfg.output_grid.shape[2]) for s in settings if s.errors}
+    depth = model.cfg.output_grid.shape[2]
+    errors = {s.name: {m: ErrorStructure(depth) for m in ("in_mask_camera", "in_mask_swarm")}
+              for s in settings if s.errors}
     C, grid_cells = model.aar.out_channels, int(np.prod(model.bev_geometry.shape))
     model.eval()
     with torch.no_grad():
@@ -101,9 +104,13 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                     for k in scored:
                         u = uavs[k]
                         cam.update(labels[k], f.semantics[u], f.mask_camera[u])
-                        if s.errors:
-                            errors[s.name].update(labels[k], f.semantics[u], f.mask_camera[u],
-                                                  np.array([invert_rigid(T)[:3, 3] for T in f.cam_from_ego[u]]), f.grid)
+                        if s.errors:  # rays from its own cameras, then from every camera of the swarm
+                            errors[s.name]["in_mask_camera"].update(
+                                labels[k], f.semantics[u], f.mask_camera[u],
+                                camera_centres(f.cam_from_ego, f.world_from_ego, u, [u]), f.grid)
+                            errors[s.name]["in_mask_swarm"].update(
+                                labels[k], f.semantics[u], f.mask_swarm[u],
+                                camera_centres(f.cam_from_ego, f.world_from_ego, u, uavs), f.grid)
                         swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
                         received = cells[k * (K - 1):(k + 1) * (K - 1)]  # [K-1, Y', X'] what its peers sent it
                         coverage.update(pillar_classes(f.semantics[u], model.cfg.query_downsample),
@@ -123,7 +130,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                          "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}
         if s.errors:
-            results[s.name]["errors"] = errors[s.name].summary()
+            results[s.name]["errors"] = {m: e.summary() for m, e in errors[s.name].items()}
     return results
 
 

@@ -181,8 +181,9 @@ def _add_eval(sub) -> None:
                         "default: the checkpoint's")
     p.add_argument("--max-frames", type=positive_int)
     p.add_argument("--errors", action="store_true",
-                   help="also say where the errors lie, alone inside mask_camera: per class, the false positives' "
-                        "distance to the nearest true voxel, the share on a camera ray in front of one, and "
+                   help="also say where the errors lie, alone inside mask_camera, and alone and with peers inside "
+                        "mask_swarm: per class, the false positives' distance to the nearest true voxel, the share "
+                        "on a camera ray in front of one, and "
                         "precision and recall per height level (docs/MODEL.md, \"Where the errors lie\")")
     p.add_argument("--providers", nargs="+", metavar="EP", help="with --models: cpu (default) or openvino")
     p.add_argument("--openvino-precision", choices=OPENVINO_PRECISIONS,
@@ -236,7 +237,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             write_text(args.json, json.dumps(r, indent=1) + "\n")
         return 0
     if args.errors:
-        _print_errors(r["errors_alone_in_mask_camera"])
+        for key in ("errors_alone_in_mask_camera", "errors_alone_in_mask_swarm", "errors_collaborative_in_mask_swarm"):
+            _print_errors(key.removeprefix("errors_").replace("_in_", " in ").replace("collaborative", "with peers"),
+                          r[key])
     cv = r["cv_bytes"]
     print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
           f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
@@ -245,9 +248,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_errors(errors: dict) -> None:
-    print("false positives alone in mask_camera: count, share within 1 / 3 / 7 voxels of a true voxel of the "
-          "class, share in front of one on a camera ray")
+def _print_errors(where: str, errors: dict) -> None:
+    print(f"false positives {where}: count, share within 1 / 3 / 7 voxels of a true voxel of the class, share in "
+          "front of one on a camera ray")
     for name, e in errors.items():
         shares = [e[k] for k in ("within_1", "within_3", "within_7", "in_front_on_ray")]
         cells = "  ".join("   n/a" if v is None else f"{100 * v:5.1f}%" for v in shares)

@@ -4,8 +4,9 @@ import itertools
 
 import numpy as np
 
-from mcop_edge.models.error_structure import ErrorStructure, distance_to, in_front_of
+from mcop_edge.models.error_structure import ErrorStructure, camera_centres, distance_to, in_front_of
 from mcop_edge.runtime.classes import FREE
+from mcop_edge.runtime.geometry import rigid
 from mcop_edge.runtime.grid import EgoGrid
 
 BUILDING, VEHICLE = 2, 4
@@ -65,3 +66,15 @@ def test_error_structure_counts_by_hand():
     assert v["false_positives"] == 1 and (v["within_1"], v["within_3"], v["within_7"]) == (0.0, 0.0, 1.0)
     assert v["recall_per_height"][0] == 0.0 and v["in_front_on_ray"] == 0.0
     assert s["road"]["false_positives"] == 0 and s["road"]["within_1"] is None
+
+
+def test_camera_centres_are_the_swarms_cameras_in_the_egos_frame():
+    quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90° about z
+    world_from_ego = np.stack([rigid(np.eye(3), np.array([10.0, 0.0, 0.0])),  # ego 0 at x = 10, facing east
+                               rigid(quarter, np.array([0.0, 5.0, 0.0]))])  # ego 1 at y = 5, facing north
+    cam_from_ego = np.stack([[rigid(np.eye(3), np.array([0.0, 0.0, -50.0]))],  # camera 50 m above its ego
+                             [rigid(np.eye(3), np.array([-2.0, 0.0, -40.0]))]])  # 2 m ahead, 40 m up
+    # UAV 1's camera: world (0, 5, 0) + its heading north · 2 m + 40 m up = (0, 7, 40); from ego 0: (−10, 7, 40)
+    np.testing.assert_allclose(camera_centres(cam_from_ego, world_from_ego, 0, [0, 1]),
+                               [[0.0, 0.0, 50.0], [-10.0, 7.0, 40.0]], atol=1e-12)
+    np.testing.assert_allclose(camera_centres(cam_from_ego, world_from_ego, 1, [1]), [[2.0, 0.0, 40.0]], atol=1e-12)

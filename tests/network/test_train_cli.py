@@ -63,6 +63,12 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     with_errors = json.loads((tmp_path / "errors.json").read_text())
     errors = with_errors["errors_alone_in_mask_camera"]
     assert "false positives alone in mask_camera" in r.stdout and "building" in r.stdout
+    assert "false positives alone in mask_swarm" in r.stdout and "false positives with peers in mask_swarm" in r.stdout
+    for key, scored in (("errors_alone_in_mask_swarm", "single_in_mask_swarm"),
+                        ("errors_collaborative_in_mask_swarm", "collaborative_in_mask_swarm")):
+        for name, e in with_errors[key].items():  # the same predictions in the same mask as the scores
+            never = with_errors[scored]["precision"][name] is None
+            assert never == all(p is None for p in e["precision_per_height"]), (key, name)
     heights = model.cfg.output_grid.shape[2]
     assert set(errors) == {"others", "ground", "building", "vegetation", "vehicle", "road"}
     assert all(len(e["precision_per_height"]) == heights for e in errors.values())
@@ -70,7 +76,7 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
         never = with_errors["single_in_mask_camera"]["precision"][name] is None
         assert never == all(p is None for p in e["precision_per_height"]), name
         assert never <= (e["false_positives"] == 0), name
-    assert "errors_alone_in_mask_camera" not in figures  # only when asked
+    assert not [k for k in figures if k.startswith("errors_")]  # only when asked
 
 
 def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tiny_bench, tmp_path):
