@@ -130,6 +130,16 @@ def _openvino_devices() -> list:
     return devices[:1]
 
 
+def openvino_unavailable() -> str | None:
+    """Why the OpenVINO provider cannot run on this machine (no plugin, or a plugin that offers no
+    CPU device, as on an AMD EPYC on 2026-12-19), or None when it can."""
+    try:
+        _openvino_devices()
+    except ProviderError as e:
+        return str(e)
+    return None
+
+
 def physical_cores() -> int:
     """Physical cores this process may run on (onnxruntime's default thread count)."""
     try:

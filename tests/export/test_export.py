@@ -25,6 +25,7 @@ from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.manifest import GRAPH_NAMES, ModelError
 from mcop_edge.runtime.pipeline import predict_swarm
+from mcop_edge.runtime.providers import openvino_unavailable
 
 REPO = Path(__file__).resolve().parents[2]
 BUNDLED = REPO / "models" / "zoo" / "tiny"
@@ -339,7 +340,9 @@ def test_openvino_gets_the_reference_fusion_graph_checked_like_the_others(export
 
 
 def test_openvino_provider_matches_the_cpu_provider_in_f32():
-    pytest.importorskip("onnxruntime_ep_openvino")
+    reason = openvino_unavailable()
+    if reason:  # the plugin is installed everywhere; only some processors get a device from it
+        pytest.skip(reason)
     cpu = Engine(BUNDLED, EngineOptions(warmup=False))
     ov = Engine(BUNDLED, EngineOptions(providers=("openvino",), warmup=False))
     assert ov.providers[0] == "OpenVINOExecutionProvider" and ov.files["fusion"] == "fusion.openvino.onnx"
