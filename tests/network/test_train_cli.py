@@ -79,6 +79,7 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     assert not [k for k in figures if k.startswith("errors_")]  # only when asked
 
 
+@pytest.mark.slow  # three trainings: 40 s on 2 idle AMD EPYC cores
 def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tiny_bench, tmp_path):
     # ξ 0.65: an untrained model's peers transmit, so the wire's random draws (restored on resume) matter
     common = ("--data", tiny_bench["out"], "--epochs", "3", "--threshold", "0.65", "--quiet")
@@ -97,6 +98,7 @@ def test_a_stopped_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_one
     assert any(not torch.equal(straight[k], at_two[k]) for k in straight)  # the third step did move the weights
 
 
+@pytest.mark.slow  # a training killed and resumed: 47 s on 2 idle AMD EPYC cores
 def test_a_run_killed_mid_epoch_resumes_from_its_last_save_every_checkpoint(tiny_bench, tmp_path):
     # a long schedule (the run is killed long before its end); last.pt every 3 steps, not only at epoch ends
     common = ("--data", tiny_bench["out"], "--epochs", "50", "--threshold", "0.65", "--quiet")
@@ -164,6 +166,7 @@ def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, 
     assert model.cfg.dmpg.mode == "full" and state["train"]["select"] == "full"
 
 
+@pytest.mark.slow  # 58 s where bfloat16 is emulated (no AVX512-BF16 or AMX)
 def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     out = tmp_path / "depth"
     r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--lovasz", "0.5", "--amp", "on",
