@@ -33,6 +33,9 @@ class EvalConfig:
     errors: bool = False  # where the errors lie, alone and with peers (error_structure.py)
 
 
+ERROR_MASKS = ("in_mask_camera", "in_mask_swarm")
+
+
 @dataclass(frozen=True)
 class Setting:
     """One way of running the swarm on frames encoded once: `evaluate_settings` scores several."""
@@ -44,7 +47,12 @@ class Setting:
     threshold: float | None = None  # DMPG ξ (default: the model's)
     mode: str | None = None  # "dmpg" or "full" (default: the model's)
     budget: int | None = None  # bytes per transmission, fp16; the best-quality cells that fit (wire.py)
-    errors: bool = False  # where the errors lie inside mask_camera and mask_swarm (error_structure.py)
+    errors: tuple[str, ...] = ()  # the masks to find where the errors lie in: "in_mask_camera", "in_mask_swarm"
+
+    def __post_init__(self):  # a list read back from JSON, or the bool of an older cache, reads as a tuple
+        object.__setattr__(self, "errors", tuple(self.errors or ()))
+        if unknown := set(self.errors) - set(ERROR_MASKS):
+            raise ValueError(f"Setting.errors: unknown masks {sorted(unknown)}; known: {', '.join(ERROR_MASKS)}")
 
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
@@ -53,9 +61,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
-    settings = [Setting("alone", collaborate=False, uavs=cfg.uavs, every_ego=cfg.every_ego, errors=cfg.errors),
+    settings = [Setting("alone", collaborate=False, uavs=cfg.uavs, every_ego=cfg.every_ego,
+                        errors=ERROR_MASKS if cfg.errors else ()),
                 Setting("together", uavs=cfg.uavs, every_ego=cfg.every_ego, threshold=cfg.threshold,
-                        mode=cfg.select, errors=cfg.errors)]
+                        mode=cfg.select, errors=("in_mask_swarm",) if cfg.errors else ())]
     start = time.perf_counter()
     res = evaluate_settings(model, ds, keys, settings, progress)
     alone, together = res["alone"], res["together"]
@@ -84,8 +93,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     dmpgs = {s.name: dmpg_variant(model, s.threshold, s.mode) for s in settings}
     metrics = {s.name: (OccupancyMetrics(), OccupancyMetrics(), PillarCoverage(), []) for s in settings}
     depth = model.cfg.output_grid.shape[2]
-    errors = {s.name: {m: ErrorStructure(depth) for m in ("in_mask_camera", "in_mask_swarm")}
-              for s in settings if s.errors}
+    errors = {s.name: {m: ErrorStructure(depth) for m in s.errors} for s in settings}
     C, grid_cells = model.aar.out_channels, int(np.prod(model.bev_geometry.shape))
     model.eval()
     with torch.no_grad():
@@ -104,10 +112,11 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                     for k in scored:
                         u = uavs[k]
                         cam.update(labels[k], f.semantics[u], f.mask_camera[u])
-                        if s.errors:  # rays from its own cameras, then from every camera of the swarm
+                        if "in_mask_camera" in s.errors:  # rays from its own cameras
                             errors[s.name]["in_mask_camera"].update(
                                 labels[k], f.semantics[u], f.mask_camera[u],
                                 camera_centres(f.cam_from_ego, f.world_from_ego, u, [u]), f.grid)
+                        if "in_mask_swarm" in s.errors:  # rays from every camera of the swarm
                             errors[s.name]["in_mask_swarm"].update(
                                 labels[k], f.semantics[u], f.mask_swarm[u],
                                 camera_centres(f.cam_from_ego, f.world_from_ego, u, uavs), f.grid)

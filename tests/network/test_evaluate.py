@@ -81,3 +81,16 @@ def test_every_ego_scores_each_uav_in_a_swarm_of_itself_and_the_next_ones(tiny_b
         sizes.append(blob_bytes(int(out["transmitted_cells"][0, 0].sum()), 8, 32 * 32))  # what the peer sent the ego
     assert res["pairs"]["in_mask_swarm"] == swarm.summary()
     assert res["pairs"]["cv_bytes"]["transmissions"] == 4 and res["pairs"]["cv_bytes"]["mean"] == float(np.mean(sizes))
+
+
+def test_a_setting_collects_errors_only_in_the_masks_it_names(tiny_bench):
+    import pytest
+
+    assert Setting("s", errors=["in_mask_swarm"]) == Setting("s", errors=("in_mask_swarm",))  # read back from JSON
+    assert Setting("s", errors=False) == Setting("s")  # a cache written when errors was a bool
+    with pytest.raises(ValueError, match="unknown masks"):
+        Setting("s", errors=("in_mask_sky",))
+    ds = SynthDataset(tiny_bench["out"], split="train")
+    res = evaluate_settings(_model(), ds, ds.keys[:1], [Setting("together", errors=("in_mask_swarm",)),
+                                                        Setting("plain")], progress=False)
+    assert set(res["together"]["errors"]) == {"in_mask_swarm"} and "errors" not in res["plain"]
