@@ -44,7 +44,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
                    help="every camera's image size in pixels, 32 to 4096 a side (default: the preset's, tiny 256,128 "
                         "oblique and 256,144 five); the field of view stays, so a larger image sees the same scene "
-                        "finer. Labels do not change")
+                        "finer. The semantics stay the seed's; the visibility masks are cast from the finer depth")
     p.add_argument("--overwrite", action="store_true", help="replace an existing benchmark folder")
     p.add_argument("--preview", action="store_true", help="also write OUT/preview.png (a contact sheet)")
     p.add_argument("--json", metavar="FILE", help="write the timing figures as JSON")
