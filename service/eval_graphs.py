@@ -14,6 +14,8 @@ import cv2
 import numpy as np
 
 from mcop_edge.runtime.engine import Engine, EngineOptions
+from mcop_edge.runtime.geometry import ego_to_pixel
+from mcop_edge.runtime.images import fit_to_model
 from mcop_edge.runtime.miou import OccupancyMetrics
 from mcop_edge.runtime.pipeline import predict_swarm
 
@@ -28,20 +30,27 @@ def _frames(root: Path, split: str, max_frames: int | None) -> list[tuple[str, i
     return keys[:max_frames] if max_frames else keys
 
 
-def _load(root: Path, scene: str, frame: int, uavs: int) -> dict:
+def _load(root: Path, scene: str, frame: int, uavs: int, size: tuple[int, int] | None = None) -> dict:
+    """One swarm frame of the benchmark's files; with `size` (W, H), every image of another size is
+    fitted to it (resized to cover, centre-cropped) with its projection, as the daemon fits an upload."""
     out: dict[str, list] = {k: [] for k in ("images", "e2p", "world_from_ego", "altitude", "semantics", "mask_camera",
                                             "mask_swarm")}
     for k in range(uavs):
         udir = root / "scenes" / scene / f"frame_{frame:03d}" / f"uav_{k}"
         meta = json.loads((udir / "meta.json").read_text())
-        imgs = []
+        imgs, e2ps = [], []
         for c in meta["cameras"]:
             img = cv2.imread(str(udir / c["image"]), cv2.IMREAD_COLOR)
             if img is None:
                 raise InputError(f"cannot read {udir / c['image']}")
-            imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+            img, e2p = cv2.cvtColor(img, cv2.COLOR_BGR2RGB), np.array(c["ego_to_pixel"])
+            if size is not None and img.shape[1::-1] != tuple(size):
+                img, K = fit_to_model(img, np.array(c["intrinsics"]), size)
+                e2p = ego_to_pixel(K, np.array(c["cam_from_ego"]))
+            imgs.append(img)
+            e2ps.append(e2p)
         out["images"].append(np.stack(imgs))
-        out["e2p"].append(np.array([c["ego_to_pixel"] for c in meta["cameras"]], dtype=np.float32))
+        out["e2p"].append(np.array(e2ps, dtype=np.float32))
         out["world_from_ego"].append(np.array(meta["world_from_ego"]))
         out["altitude"].append(float(meta["altitude"]))
         with np.load(udir / "labels.npz") as z:
@@ -92,7 +101,10 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
     root = Path(data)
     if (root / "index.json").is_file():
         keys = _frames(root, split, max_frames)
-        load = _load
+        size = tuple(engine.manifest.image_size)
+
+        def load(root: Path, scene: str, frame: int, uavs: int) -> dict:
+            return _load(root, scene, frame, uavs, size)
     else:
         keys, load = _real_frames(root, split, max_frames, engine)
     alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()

@@ -140,7 +140,11 @@ def test_bundled_model_graphs_match_its_checkpoint(val_bench):
     engine = Engine(BUNDLED)
     assert engine.manifest.fingerprint == model_fingerprint(model)
     assert engine.manifest.raw["parity"]["worst_chain"]["collaborative_label_agreement"] >= 0.999
-    frame = SynthDataset(val_bench["out"], split="train")[0]
+    from mcop_edge.models.data.source import ModelInput, open_dataset
+
+    # the benchmark's frames fitted to the model's image size, as eval and the daemon fit them
+    ds = open_dataset(val_bench["out"], split="train", fit=ModelInput.of(model.cfg))
+    frame = ds.load(*ds.keys[0])
     assert _swarm_parity(model, engine, frame) >= 0.999
 
 
@@ -346,9 +350,11 @@ def test_openvino_provider_matches_the_cpu_provider_in_f32():
     cpu = Engine(BUNDLED, EngineOptions(warmup=False))
     ov = Engine(BUNDLED, EngineOptions(providers=("openvino",), warmup=False))
     assert ov.providers[0] == "OpenVINOExecutionProvider" and ov.files["fusion"] == "fusion.openvino.onnx"
-    rig = np.array([[[152.5, 0, 127.5, 0], [0, 152.5, 63.5, 0], [0, 0, 1, 0], [0, 0, 0, 1]]], np.float32)
+    W, H = cpu.manifest.raw["cameras"]["image_size"]
+    f = 152.5 * W / 256  # the tiny rig's focal length at the bundled model's image size
+    rig = np.array([[[f, 0, (W - 1) / 2, 0], [0, f, (H - 1) / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]]], np.float32)
     rig = rig @ np.array([[1, 0, 0, 0], [0, 0, -1, 55.0], [0, 1, 0, 0], [0, 0, 0, 1]], np.float32)  # looking ahead
-    images = np.random.default_rng(1).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
+    images = np.random.default_rng(1).integers(0, 256, (1, H, W, 3), dtype=np.uint8)
     a, b = cpu.encode(images, rig), ov.encode(images, rig)
     assert verify.rel_err(b["occ_feat"], a["occ_feat"]) < 1e-4
     fa = cpu.fuse(a["occ_feat"], np.zeros((8, 32, 32), np.float32), np.zeros((32, 32), bool), ("labels", "logits"))

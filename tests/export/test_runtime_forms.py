@@ -49,7 +49,8 @@ def _compare(model: MCOP, images: torch.Tensor, e2p: torch.Tensor) -> dict:
 @pytest.mark.parametrize("pitch", [50.0, 89.0, -60.0])  # oblique, straight down, seeing nothing
 def test_bundled_model_runtime_form_equals_reference(pitch):
     model, _ = load_model(BUNDLED)
-    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    W, H = model.cfg.image_size
+    images = torch.randint(0, 256, (1, 1, H, W, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
     r = _compare(model.eval(), images, _rig(model, pitch))
     assert r["occ"] < 1e-5 and r["bev"] < 1e-5 and r["logits"] < 1e-5, r
     assert r["labels"] > 0.9999, r
@@ -79,7 +80,8 @@ def test_exported_encoder_runs_when_no_query_is_seen(tmp_path):
     io = graph_io(model)
     _export_graph(runtime_form(model), "encoder", io["encoder"], tmp_path / "encoder.onnx", 17)
     session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
-    images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
+    W, H = model.cfg.image_size
+    images = np.random.default_rng(0).integers(0, 256, (1, H, W, 3), dtype=np.uint8)
     for rig in (verify.sky_rig(model), verify.synthetic_rig(model)):
         occ, _ = session.run(None, {"images": images, "ego_to_pixel": rig})
         with torch.no_grad():

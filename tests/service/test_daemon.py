@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from mcop_edge.models.data.reader import SynthDataset
+from mcop_edge.models.data.source import ModelInput
 from mcop_edge.runtime import codec
 from mcop_edge.runtime.engine import Engine, EngineOptions
 from mcop_edge.runtime.node import Node, NodeConfig
@@ -94,9 +95,11 @@ def test_two_daemons_fuse_exactly_what_the_graphs_compute_in_process(swarm):
     with np.load(io.BytesIO(body)) as z:
         served, served_mask = z["labels"], z["received_mask"]
 
-    # the expectation comes from the benchmark's own arrays, not from the daemon's pose parsing
-    frame = SynthDataset(swarm["bench"], split="val")[0]  # scene_0008, frame 0
+    # the expectation comes from the benchmark's own arrays, not from the daemon's pose parsing,
+    # fitted to the model's image size as the daemon fits an upload
     engine = Engine(MODELS, EngineOptions(intra_op_threads=1))
+    ds = SynthDataset(swarm["bench"], split="val")
+    frame = ModelInput(engine.manifest.image_size, ds.grid).fit(ds[0])  # scene_0008, frame 0
     nodes = [Node(engine, NodeConfig(uav_id=k + 1)) for k in range(2)]  # the daemons' protocol, in process
     frames = [node.encode(frame.images[k], frame.ego_to_pixel[k].astype(np.float32), frame.world_from_ego[k],
                           float(frame.altitude[k]), t) for k, node in enumerate(nodes)]

@@ -12,11 +12,13 @@ import cv2
 import numpy as np
 import pytest
 
+from mcop_edge.runtime.images import fit_to_model
+from mcop_edge.runtime.manifest import read_manifest
 from mcop_edge.runtime.pose import rotation_to_quaternion
 from mcop_edge.service.demo import get, post_form, uav_frame
 from mcop_edge.service.pose_field import parse_pose
 
-from .test_daemon import free_port, start_daemon, stop
+from .test_daemon import MODELS, free_port, start_daemon, stop
 
 pytest.importorskip("foxglove", reason="the foxglove extra is not installed")
 from .foxglove_client import FoxgloveClient  # noqa: E402
@@ -83,8 +85,10 @@ def test_foxglove_client_decodes_what_predict_answered(val_bench, tmp_path):
     image = got["/uav1/camera"][-1]
     seen = np.frombuffer(image.data, np.uint8).reshape(image.height, image.width, 3)
     upload = cv2.cvtColor(cv2.imread(str(ufs[0].images[0])), cv2.COLOR_BGR2RGB)
-    assert image.encoding == "rgb8" and seen.shape == upload.shape  # the benchmark's JPEGs are model-sized
-    assert np.abs(seen.astype(int) - upload.astype(int)).mean() < 1.0
+    # what the model saw: the upload fitted to the model's image size
+    fitted, _ = fit_to_model(upload, np.eye(3), read_manifest(MODELS).image_size)
+    assert image.encoding == "rgb8" and seen.shape == fitted.shape
+    assert np.abs(seen.astype(int) - fitted.astype(int)).mean() < 1.0
 
     peers = got["/uav1/peers"][-1]
     assert peers["uav_id"] == 1 and peers["peers"][0]["status"] == "ok" and peers["peers"][0]["cells"] > 0
