@@ -6,6 +6,7 @@ only when needed and fitted to the graphs' image size and grid (docs/DATASET.md)
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -101,10 +102,7 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
     root = Path(data)
     if (root / "index.json").is_file():
         keys = _frames(root, split, max_frames)
-        size = tuple(engine.manifest.image_size)
-
-        def load(root: Path, scene: str, frame: int, uavs: int) -> dict:
-            return _load(root, scene, frame, uavs, size)
+        load = functools.partial(_load, size=tuple(engine.manifest.image_size))
     else:
         keys, load = _real_frames(root, split, max_frames, engine)
     alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
