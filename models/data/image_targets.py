@@ -14,7 +14,8 @@ import numpy as np
 from mcop_edge.runtime.classes import FREE
 from mcop_edge.runtime.grid import EgoGrid
 
-RAYS_PER_CHUNK = 4096  # rays marched together (points in flight: rays × steps × 3 float64)
+RAYS_PER_CHUNK = 4096  # rays sampled together (points in flight: rays × BLOCK_SAMPLES × 3 float64)
+BLOCK_SAMPLES = 32  # samples along each ray per block; a ray that has hit is dropped before the next
 
 
 def cell_centres(cells_hw: tuple[int, int], stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -30,30 +31,59 @@ def first_hit(semantics: np.ndarray, grid: EgoGrid, ego_to_pixel: np.ndarray, ce
     """Along the ray of each cell centre of a stride-`stride` map of `cells_hw` (h, w): the camera
     z-depth float32 [h, w] of the first voxel of `semantics` uint8 [X, Y, Z] (on `grid`) that is
     not free, inf where there is none closer than `depth_max`, and that voxel's class uint8 [h, w]
-    (FREE where none). ego_to_pixel [4, 4] = pad(K) · cam_from_ego. The ray is marched in steps of
+    (FREE where none). ego_to_pixel [4, 4] = pad(K) · cam_from_ego. The ray is sampled every
     `step` m of camera z (default: a quarter of the smallest voxel side), so the depth is the
-    first sample inside the voxel, at most one step (times the ray's slope) past its face."""
+    first sample inside the voxel, at most one step (times the ray's slope) past its face.
+
+    Only the samples near the grid's box are looked at, block by block along the rays, and a ray
+    stops at its first hit: the same samples decide as in a march over the whole of [step,
+    depth_max), at a fraction of the cost (the training loader computes this per camera and step)."""
     step = 0.25 * min(grid.voxel_size) if step is None else step
     inv = np.linalg.inv(np.asarray(ego_to_pixel, np.float64))  # ego = inv · (u·z, v·z, z, 1)
     u, v = cell_centres(cells_hw, stride)
     dirs = (inv[:3, :3] @ np.stack([u, v, np.ones_like(u)])).T  # [R, 3] ego metres per metre of z
     origin = inv[:3, 3]
     t = np.arange(step, depth_max, step)  # [T] camera z of the samples
+    first, last = samples_near_box(origin, dirs, grid, step, len(t))  # [R] sample indices, first > last: none
     depth = np.full(len(u), np.inf, np.float32)
     cls = np.full(len(u), FREE, np.uint8)
-    for r0 in range(0, len(u), RAYS_PER_CHUNK):
-        d = dirs[r0:r0 + RAYS_PER_CHUNK]
-        idx, inside = grid.index_of(origin + t[None, :, None] * d[:, None, :])  # [r, T, 3], [r, T]
-        idx = np.where(inside[..., None], idx, 0)
-        label = semantics[idx[..., 0], idx[..., 1], idx[..., 2]]  # [r, T]
-        occupied = inside & (label != FREE)
-        hit = occupied.any(1)
-        first = occupied.argmax(1)
-        rows = np.nonzero(hit)[0]
-        depth[r0 + rows] = t[first[rows]]
-        cls[r0 + rows] = label[rows, first[rows]]
+    pending = np.nonzero(first <= last)[0]  # rays that may still hit
+    k0 = int(first[pending].min()) if len(pending) else len(t)
+    while len(pending) and k0 < len(t):
+        pending = pending[last[pending] >= k0]  # past the box: no hit
+        ks = np.arange(k0, min(k0 + BLOCK_SAMPLES, len(t)))  # [S]
+        for r0 in range(0, len(pending), RAYS_PER_CHUNK):
+            rays = pending[r0:r0 + RAYS_PER_CHUNK]
+            idx, inside = grid.index_of(origin + t[ks][None, :, None] * dirs[rays][:, None, :])  # [r, S, 3], [r, S]
+            idx = np.where(inside[..., None], idx, 0)
+            label = semantics[idx[..., 0], idx[..., 1], idx[..., 2]]  # [r, S]
+            occupied = inside & (label != FREE)
+            hit = occupied.any(1)
+            at = occupied.argmax(1)[hit]
+            depth[rays[hit]] = t[ks[at]]
+            cls[rays[hit]] = label[hit, at]
+        pending = pending[depth[pending] == np.inf]
+        k0 += BLOCK_SAMPLES
     h, w = cells_hw
     return depth.reshape(h, w), cls.reshape(h, w)
+
+
+def samples_near_box(origin: np.ndarray, dirs: np.ndarray, grid: EgoGrid, step: float,
+                     samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """For rays origin + t · dirs [R, 3] sampled at t = step · (k + 1), k < `samples`: the first and
+    last k (int64 [R] each) between which a sample can be inside `grid`'s box (the slab test, widened
+    by a sample on each side against rounding); first > last where the ray misses the box."""
+    lo, hi = grid.lower, grid.lower + np.asarray(grid.extent)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (lo - origin) / dirs, (hi - origin) / dirs  # [R, 3]; ±inf (or nan) along an axis with d = 0
+    parallel = dirs == 0
+    inside_slab = (origin >= lo) & (origin < hi)  # an axis with d = 0 is inside for every t, or for none
+    enter = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t0, t1)).max(1)
+    leave = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t0, t1)).min(1)
+    first = np.floor(np.clip(enter / step, -1.0, samples + 1.0)).astype(np.int64) - 2
+    last = np.ceil(np.clip(leave / step, -1.0, samples + 1.0)).astype(np.int64)
+    first, last = np.maximum(first, 0), np.minimum(last, samples - 1)
+    return first, np.where(enter <= leave, last, -1)
 
 
 def feature_cells(image_size: tuple[int, int], stride: int) -> tuple[int, int]:

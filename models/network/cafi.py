@@ -10,6 +10,7 @@ empty: the same graph predicts from the ego's own features.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -91,4 +92,9 @@ class OccupancyHead(nn.Module):
         self.mlp = nn.Sequential(nn.Conv3d(in_channels, hidden, 1), nn.Softplus(), nn.Conv3d(hidden, num_classes, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mlp(x)
+        # the 1 × 1 × 1 convolutions as matrix products over channels-last voxels: the same function
+        # of the same weights, ~2× faster to train on CPU than Conv3d, whose batch-1 backward is slow
+        first, act, second = self.mlp
+        y = x.movedim(1, -1)  # [B, Z, Y, X, C]
+        y = F.linear(act(F.linear(y, first.weight.flatten(1), first.bias)), second.weight.flatten(1), second.bias)
+        return y.movedim(-1, 1)  # [B, classes, Z, Y, X]

@@ -35,15 +35,13 @@ def ms_deform_attn(value: torch.Tensor, spatial_shapes: torch.Tensor | Sequence[
     # grid_sample wants [-1, 1]; points far outside read zeros either way, and clamping them keeps
     # grid_sample's index arithmetic in range (huge coordinates crash its CPU backward)
     grids = (2.0 * sampling_locations - 1.0).clamp(-2.0, 2.0)
-    sampled = []
-    for lvl, (h, w) in enumerate(shapes):
+    weights = attention_weights.transpose(1, 2).flatten(0, 1)  # [B·heads, Q, L, P]
+    out = 0.0
+    for lvl, (h, w) in enumerate(shapes):  # summed level by level: no [B·heads, c, Q, L·P] stack to copy
         v = value_levels[lvl].flatten(2).transpose(1, 2).reshape(B * heads, head_dim, h, w)  # [B·heads, c, h, w]
         g = grids[:, :, :, lvl].transpose(1, 2).flatten(0, 1)  # [B·heads, Q, P, 2]
-        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros",
-                                     align_corners=False))  # [B·heads, c, Q, P]
-    stacked = torch.stack(sampled, dim=-2).flatten(-2)  # [B·heads, c, Q, L·P]
-    w = attention_weights.transpose(1, 2).reshape(B * heads, 1, Q, L * P)  # [B·heads, 1, Q, L·P]
-    out = (stacked * w).sum(-1)  # [B·heads, c, Q]
+        sampled = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B·heads, c, Q, P]
+        out = out + (sampled * weights[:, None, :, lvl]).sum(-1)  # [B·heads, c, Q]
     return out.view(B, heads * head_dim, Q).transpose(1, 2).contiguous()  # [B, Q, C]
 
 

@@ -104,7 +104,7 @@ class MCOP(nn.Module):
         B, K = bev.shape[:2]
         masks = {k: v.unflatten(0, (B, K)) for k, v in dmpg(bev.flatten(0, 1), altitude.flatten(0, 1)).items()}
         support, request, quality = masks["support"], masks["request"], masks["quality"]
-        logits, sent, cells_sent = [], [], []
+        inputs, sent, cells_sent = [], [], []  # inputs: each ego's (received, received_mask)
         for k in range(K):
             feats, cells = [], []
             for j in range(K) if collaborate else []:
@@ -116,11 +116,14 @@ class MCOP(nn.Module):
                     f, c = transmit(f, c, bev_warp.warp_features(quality[:, j, None], self.bev_geometry, A)[:, 0], wire)
                 feats.append(f)
                 cells.append(c)
-            received, received_mask = aggregate(feats, cells, bev[:, k])
-            logits.append(self.fuse(occ[:, k], received, received_mask))
+            inputs.append(aggregate(feats, cells, bev[:, k]))
             sent += feats
             cells_sent += cells
-        return {"logits": torch.stack(logits, 1),
+        # every ego fused in one batch: [B·K] runs the 3-D convolutions far faster than K calls of B
+        received = torch.stack([r for r, _ in inputs], 1).flatten(0, 1)  # [B·K, C_bev, Y', X']
+        received_mask = torch.stack([m for _, m in inputs], 1).flatten(0, 1)  # [B·K, Y', X']
+        logits = self.fuse(occ.flatten(0, 1), received, received_mask).unflatten(0, (B, K))
+        return {"logits": logits,
                 "occupancy_logits": enc["occupancy_logits"],
                 "perception_logits": masks["perception_logits"],
                 **{k: enc[k] for k in ("depth_logits", "image_class_logits") if k in enc},

@@ -85,6 +85,41 @@ def test_first_hit_of_a_camera_looking_down_on_a_slab_and_a_box():
     assert np.isinf(depth).all() and (cls == FREE).all()
 
 
+def march_every_sample(semantics, grid, ego_to_pixel, cells_hw, stride, depth_max, step):
+    """The first hit by brute force: every sample of every ray, [step, depth_max) in steps of `step`."""
+    inv = np.linalg.inv(ego_to_pixel)
+    u, v = cell_centres(cells_hw, stride)
+    dirs = (inv[:3, :3] @ np.stack([u, v, np.ones_like(u)])).T
+    t = np.arange(step, depth_max, step)
+    idx, inside = grid.index_of(inv[:3, 3] + t[None, :, None] * dirs[:, None, :])
+    label = semantics[tuple(np.where(inside[..., None], idx, 0).transpose(2, 0, 1))]
+    occupied = inside & (label != FREE)
+    hit, at = occupied.any(1), occupied.argmax(1)
+    depth = np.where(hit, t[at], np.inf).astype(np.float32)
+    cls = np.where(hit, label[np.arange(len(u)), at], FREE).astype(np.uint8)
+    return depth.reshape(cells_hw), cls.reshape(cells_hw)
+
+
+def test_first_hit_takes_the_samples_a_march_of_the_whole_ray_takes(tiny_bench):
+    """The box clipping and the early stop change which samples are computed, never the answer:
+    on a generated scene, for every UAV, with a camera inside the grid and one parallel to an axis."""
+    f = SynthDataset(tiny_bench["out"], split="train")[0]
+    H, W = f.images.shape[2:4]
+    cells, step = feature_cells((W, H), FIRST_LEVEL_STRIDE), 0.25 * min(f.grid.voxel_size)
+    cameras = [(f.semantics[k], f.ego_to_pixel[k, 0]) for k in range(f.num_uavs)]
+    K = f.intrinsics[0, 0]
+    inside = G.rigid(G.camera_mount(0.0, math.radians(10.0)), np.array([0.0, 0.0, 8.0]))  # 8 m up, inside the box
+    level = G.rigid(G.camera_mount(0.0, 0.0), np.array([0.0, 0.0, 30.0]))  # horizontal, above the box
+    cameras += [(f.semantics[0], G.ego_to_pixel(K, G.invert_rigid(m))) for m in (inside, level)]
+    hits = []
+    for sem, e2p in cameras:
+        depth, cls = first_hit(sem, f.grid, e2p, cells, FIRST_LEVEL_STRIDE, 120.0)
+        ref_depth, ref_cls = march_every_sample(sem, f.grid, e2p, cells, FIRST_LEVEL_STRIDE, 120.0, step)
+        assert np.array_equal(depth, ref_depth) and np.array_equal(cls, ref_cls)
+        hits.append(np.isfinite(depth).mean())
+    assert all(0.0 < h < 1.0 for h in hits), hits  # every camera has rays that hit and rays that miss
+
+
 @pytest.mark.parametrize("preset", ["tiny", "paper"])
 def test_feature_cells_are_the_first_fpn_level(preset):
     cfg = network_config(preset)
