@@ -119,7 +119,8 @@ class MCOP(nn.Module):
             inputs.append(aggregate(feats, cells, bev[:, k]))
             sent += feats
             cells_sent += cells
-        # every ego fused in one batch: [B·K] runs the 3-D convolutions far faster than K calls of B
+        # every ego fused in one batch: [B·K] runs the 3-D convolutions far faster than K calls of B; in
+        # training CAFI's batch norms then take their statistics over the K egos (docs/MODEL.md, CAFI)
         received = torch.stack([r for r, _ in inputs], 1).flatten(0, 1)  # [B·K, C_bev, Y', X']
         received_mask = torch.stack([m for _, m in inputs], 1).flatten(0, 1)  # [B·K, Y', X']
         logits = self.fuse(occ.flatten(0, 1), received, received_mask).unflatten(0, (B, K))
