@@ -95,6 +95,6 @@ class OccupancyHead(nn.Module):
         # the 1 × 1 × 1 convolutions as matrix products over channels-last voxels: the same function
         # of the same weights, ~2× faster to train on CPU than Conv3d, whose batch-1 backward is slow
         first, act, second = self.mlp
-        y = x.movedim(1, -1)  # [B, Z, Y, X, C]
+        y = x.permute(0, 2, 3, 4, 1)  # [B, Z, Y, X, C] (positive axes: the ONNX exporter writes them as given)
         y = F.linear(act(F.linear(y, first.weight.flatten(1), first.bias)), second.weight.flatten(1), second.bias)
-        return y.movedim(-1, 1)  # [B, classes, Z, Y, X]
+        return y.permute(0, 4, 1, 2, 3)  # [B, classes, Z, Y, X]
