@@ -104,7 +104,7 @@ class MCOP(nn.Module):
         B, K = bev.shape[:2]
         masks = {k: v.unflatten(0, (B, K)) for k, v in dmpg(bev.flatten(0, 1), altitude.flatten(0, 1)).items()}
         support, request, quality = masks["support"], masks["request"], masks["quality"]
-        inputs, sent, cells_sent = [], [], []  # inputs: each ego's (received, received_mask)
+        received, received_mask, sent, cells_sent = [], [], [], []  # per ego: what reached it, and its cells
         for k in range(K):
             feats, cells = [], []
             for j in range(K) if collaborate else []:
@@ -116,14 +116,15 @@ class MCOP(nn.Module):
                     f, c = transmit(f, c, bev_warp.warp_features(quality[:, j, None], self.bev_geometry, A)[:, 0], wire)
                 feats.append(f)
                 cells.append(c)
-            inputs.append(aggregate(feats, cells, bev[:, k]))
+            r, m = aggregate(feats, cells, bev[:, k])
+            received.append(r)
+            received_mask.append(m)
             sent += feats
             cells_sent += cells
         # every ego fused in one batch: [B·K] runs the 3-D convolutions far faster than K calls of B; in
         # training CAFI's batch norms then take their statistics over the K egos (docs/MODEL.md, CAFI)
-        received = torch.stack([r for r, _ in inputs], 1).flatten(0, 1)  # [B·K, C_bev, Y', X']
-        received_mask = torch.stack([m for _, m in inputs], 1).flatten(0, 1)  # [B·K, Y', X']
-        logits = self.fuse(occ.flatten(0, 1), received, received_mask).unflatten(0, (B, K))
+        logits = self.fuse(occ.flatten(0, 1), torch.stack(received, 1).flatten(0, 1),  # [B·K, C_bev, Y', X']
+                           torch.stack(received_mask, 1).flatten(0, 1)).unflatten(0, (B, K))  # [B·K, Y', X']
         return {"logits": logits,
                 "occupancy_logits": enc["occupancy_logits"],
                 "perception_logits": masks["perception_logits"],
