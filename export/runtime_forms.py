@@ -66,13 +66,14 @@ class FastVoxelImageAttention(nn.Module):
         self.attention_weights = copy.deepcopy(ref.attention_weights)
         self.value_proj = copy.deepcopy(ref.value_proj)
         self.output_proj = copy.deepcopy(ref.output_proj)
+        self.ray = copy.deepcopy(ref.ray)
 
     def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
                 feats: list[torch.Tensor], scale: torch.Tensor,
-                anchors_weight: torch.Tensor | None = None) -> torch.Tensor:
+                anchors_weight: torch.Tensor | None = None, anchors_depth: torch.Tensor | None = None) -> torch.Tensor:
         """query [1, Q, C]; anchors_uv [1, N, Q, A, 2]; anchors_valid [1, N, Q, A]; feats: per level
         [N, C, h, w]; `scale` is folded into the grid weights at construction; anchors_weight
-        [1, N, Q, A] or None as in the reference. Returns [1, Q, C]."""
+        [1, N, Q, A] or None, and anchors_depth [1, N, Q, A], as in the reference. Returns [1, Q, C]."""
         C, H, L, A, P = self.C, self.H, self.L, self.A, self.P
         N, Q = anchors_uv.shape[1], query.shape[1]
         c = C // H
@@ -103,6 +104,10 @@ class FastVoxelImageAttention(nn.Module):
             weights = weights * w[:, None, None, :, :, None].expand(-1, -1, -1, -1, -1, P).reshape(N, 1, 1, -1, A * P)
         sampled = sampled.view(N, L * H, c, -1, A * P) * weights
         out = sampled.sum(-1).view(N, L, C, -1).sum(1)  # [N, C, Qv + 1]: channels (head, c)
+        if self.ray is not None:  # a camera that does not see the query adds nothing, as in the reference
+            depth = anchors_depth[0].index_select(1, torch.cat([index, spare]))  # [N, Qv + 1, A]
+            out = self.ray(out.transpose(1, 2), depth) * seen.any(-1)[..., None]  # [N, Qv + 1, C]
+            out = out.transpose(1, 2)  # [N, C, Qv + 1]
         if N > 1:  # the mean over the cameras that see the query
             out = (out.sum(0) / seen.any(-1).sum(0).clamp(min=1)[None]).t()  # [Qv + 1, C]
         else:

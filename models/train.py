@@ -44,6 +44,7 @@ class TrainConfig:
     depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
     depth_attention: bool = True  # with depth_bins; False: the depth head is a training target only
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
+    ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
     image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
@@ -131,7 +132,8 @@ def build_model(cfg: TrainConfig) -> MCOP:
     overrides = {k: v for k, v in chosen.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
-                         depth_attention=cfg.depth_attention, image_classes=cfg.image_classes, **overrides)
+                         depth_attention=cfg.depth_attention, image_classes=cfg.image_classes,
+                         ray_depth=cfg.ray_depth, **overrides)
     return MCOP(net)
 
 

@@ -84,6 +84,10 @@ def _add_train(sub) -> None:
     p.add_argument("--depth-attention", type=_on_off, default=True, metavar="on|off",
                    help="with --depth-bins: on (default), the image attention weighs its samples by the depth head; "
                         "off, the depth head is only a training target of the backbone (not exported)")
+    p.add_argument("--ray-depth", type=_on_off, default=False, metavar="on|off",
+                   help="on: the image attention mixes what each camera's anchors sample with their depth along "
+                        "its rays, so voxels in front of a facade can tell themselves from it (docs/MODEL.md, "
+                        "\"Depth\"); off (default)")
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
@@ -143,7 +147,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
-                         depth_attention=args.depth_attention, backbone_width=args.backbone_width,
+                         depth_attention=args.depth_attention, ray_depth=args.ray_depth,
+                         backbone_width=args.backbone_width,
                          query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
                          affinity=args.affinity,
                          image_classes=args.image_classes, depth_weight=args.depth_weight,

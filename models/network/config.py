@@ -35,6 +35,7 @@ class MCOPConfig:
     # with depth_bins: True, the attention weighs its anchors by the depth head; False, the head is only
     # an auxiliary target of the backbone (training only, like image_classes, and not exported)
     depth_attention: bool = True
+    ray_depth: bool = False  # the image attention reads its anchors' camera depth (depth.py, RayDepthMix)
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
     compress: str = "aar"  # aar | avg | conv | none
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)

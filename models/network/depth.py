@@ -77,6 +77,37 @@ def anchor_depth_weight(depth_logits: torch.Tensor, anchors_uv: torch.Tensor, an
     return torch.exp(sharpness * torch.log(ratio)).view(B, N, Q, A)
 
 
+RAY_DEPTH_SCALE = 100.0  # m: `RayDepthMix` reads the anchors' camera z as d / 100
+
+
+class RayDepthMix(nn.Module):
+    """What one camera's samples say, mixed with how far along that camera's rays the query lies.
+
+    Every voxel query along one camera ray reads the same pixels, and the learned queries cannot
+    know their own depth along the ray: the camera's pitch and the UAV's altitude change from one
+    UAV to the next. This gives each camera's sampled features x [..., C] of a query the camera
+    z-depths d [..., A] of its anchors, before the mean over the cameras:
+
+        x + W2 · ReLU(W1 · [x, d / 100 m] + b1) + b2
+
+    so that the next layers can weigh "a facade in these pixels" against "this voxel is nearer to
+    the camera than that". No depth target: the task loss alone teaches it, unlike the depth head
+    above. W2 and b2 start at zero, so the attention starts as it is without it.
+    """
+
+    def __init__(self, channels: int, anchors: int) -> None:
+        super().__init__()
+        self.mix = nn.Linear(channels + anchors, channels)
+        self.out = nn.Linear(channels, channels)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, sampled: torch.Tensor, anchors_depth: torch.Tensor) -> torch.Tensor:
+        """sampled [..., C], anchors_depth [..., A] m → [..., C]."""
+        mixed = torch.relu(self.mix(torch.cat([sampled, anchors_depth / RAY_DEPTH_SCALE], -1)))
+        return sampled + self.out(mixed)
+
+
 def depth_bin_target(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:
     """Class [...] long of camera z-depths [...] m: the bin floor(d / Δ), and `bins` ("nothing in the
     grid") where d is inf or ≥ depth_max."""

@@ -31,7 +31,8 @@ class MCOP(nn.Module):
         self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_extra_levels)
         self.safe = SAFE(SAFEConfig(query_grid=q, embed_dims=cfg.embed_dims, num_heads=cfg.num_heads,
                                     num_levels=cfg.num_levels, anchors=cfg.anchors, image_points=cfg.image_points,
-                                    voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims))
+                                    voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims,
+                                    ray_depth=cfg.ray_depth))
         self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins, cfg.depth_attention) if cfg.depth_bins else None
         self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes) if cfg.image_classes else None
         self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,

@@ -19,7 +19,7 @@ from mcop_edge.runtime.grid import EgoGrid
 from .autocast import float32
 from .backbone import FIRST_LEVEL_STRIDE
 from .deform_attn import MSDeformAttn, ms_deform_attn
-from .depth import anchor_depth_weight
+from .depth import RayDepthMix, anchor_depth_weight
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,7 @@ class SAFEConfig:
     voxel_points: int = 4  # sampling points per head and z-slice (P_r)
     layers: int = 2  # encoder layers (each: image attention, voxel attention, FFN)
     ffn_dims: int = 128
+    ray_depth: bool = False  # each camera's samples mixed with its anchors' camera depth (depth.RayDepthMix)
 
 
 def anchor_points(grid: EgoGrid, anchors: int) -> torch.Tensor:
@@ -98,13 +99,15 @@ class VoxelImageAttention(nn.Module):
         nn.init.uniform_(self.sampling_offsets.bias, -0.5, 0.5)  # pixels of each level
         nn.init.zeros_(self.attention_weights.weight)
         nn.init.zeros_(self.attention_weights.bias)
+        self.ray = RayDepthMix(C, A) if cfg.ray_depth else None
 
     def forward(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
                 feats: list[torch.Tensor], scale: torch.Tensor,
-                anchors_weight: torch.Tensor | None = None) -> torch.Tensor:
+                anchors_weight: torch.Tensor | None = None, anchors_depth: torch.Tensor | None = None) -> torch.Tensor:
         """query [B, Q, C]; anchors_uv [B, N, Q, A, 2] normalised to the image; anchors_valid
         [B, N, Q, A]; feats: per level [B·N, C, h, w]; scale [L, 2] from `level_scale`;
-        anchors_weight [B, N, Q, A] scales what each anchor samples (depth.py), None: 1. Returns [B, Q, C]."""
+        anchors_weight [B, N, Q, A] scales what each anchor samples (depth.py), None: 1;
+        anchors_depth [B, N, Q, A] camera z in m, read with `ray_depth` only. Returns [B, Q, C]."""
         cfg = self.cfg
         B, Q, C = query.shape
         N = anchors_uv.shape[1]
@@ -121,6 +124,8 @@ class VoxelImageAttention(nn.Module):
         seen = seen.view(B, N, Q, 1, 1, A, 1)
         weights = (weights.view(B, 1, Q, H, L, A, P) * seen).view(B * N, Q, H, L, A * P)
         out = ms_deform_attn(value, shapes, loc, weights).view(B, N, Q, C)  # [B, N, Q, C]
+        if self.ray is not None:
+            out = self.ray(out, anchors_depth)  # [B, N, Q, C]
         cams = anchors_valid.any(-1).to(query.dtype)  # [B, N, Q]: camera sees the query
         out = (out * cams[..., None]).sum(1) / cams.sum(1).clamp(min=1.0)[..., None]  # [B, Q, C]
         return self.output_proj(out)
@@ -153,8 +158,9 @@ class SAFELayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(C, cfg.ffn_dims), nn.ReLU(inplace=True), nn.Linear(cfg.ffn_dims, C))
         self.norms = nn.ModuleList(nn.LayerNorm(C) for _ in range(3))
 
-    def forward(self, query, anchors_uv, anchors_valid, feats, scale, anchors_weight=None):
-        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats, scale, anchors_weight))
+    def forward(self, query, anchors_uv, anchors_valid, feats, scale, anchors_weight=None, anchors_depth=None):
+        query = self.norms[0](query + self.image_attn(query, anchors_uv, anchors_valid, feats, scale, anchors_weight,
+                                                      anchors_depth))
         query = self.norms[1](query + self.voxel_attn(query))
         return self.norms[2](query + self.ffn(query))
 
@@ -183,5 +189,5 @@ class SAFE(nn.Module):
         scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats]).to(uv.device)
         query = self.queries[None].expand(B, -1, -1)
         for layer in self.layers:
-            query = layer(query, uv, valid, feats, scale, weight)
+            query = layer(query, uv, valid, feats, scale, weight, depth)
         return query.transpose(1, 2).reshape(B, -1, Z, Y, X)  # F_occ [B, C, Z', Y', X']

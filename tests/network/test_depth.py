@@ -253,3 +253,72 @@ def test_a_depth_head_without_attention_is_a_training_target_only(tmp_path):
     _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
     names = [i.name for i in onnx.load(str(tmp_path / "encoder.onnx")).graph.initializer]
     assert not any("depth" in n for n in names)
+
+
+def test_ray_depth_mix_by_hand_and_starts_as_the_identity():
+    from mcop_edge.models.network.depth import RayDepthMix
+
+    mix = RayDepthMix(2, 1)
+    x = torch.tensor([[1.0, -2.0], [0.5, 0.5]])  # [Q, C]
+    d = torch.tensor([[50.0], [200.0]])  # [Q, A] m
+    assert torch.equal(mix(x, d), x)  # W2 = 0 at the start: the attention without it
+    with torch.no_grad():
+        mix.mix.weight.copy_(torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, -1.0]]))  # [d/100, x0 − d/100]
+        mix.mix.bias.zero_()
+        mix.out.weight.copy_(torch.tensor([[1.0, 0.0], [0.0, 2.0]]))
+        mix.out.bias.copy_(torch.tensor([0.0, 1.0]))
+    # row 0: hidden = relu([0.5, 1 − 0.5]) = [0.5, 0.5] → x + [0.5, 2·0.5 + 1] = [1.5, 0]
+    # row 1: hidden = relu([2, 0.5 − 2]) = [2, 0] → x + [2, 1] = [2.5, 1.5]
+    assert mix(x, d).flatten().tolist() == pytest.approx([1.5, 0.0, 2.5, 1.5])
+
+
+def _ray_model(cameras: int = 1) -> MCOP:
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", num_cameras=cameras, ray_depth=True)).eval()
+    for layer in model.safe.layers:  # a trained-looking mix, not the identity it starts as
+        torch.nn.init.normal_(layer.image_attn.ray.out.weight, std=0.5)
+    return model
+
+
+def test_ray_depth_changes_what_queries_along_one_ray_read():
+    """Voxels in front of and behind a surface read the same pixels; with the mix, their features differ by depth."""
+    model = _ray_model()
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    e2p = _rig(1)
+    far = e2p.clone()
+    far[..., :3, :] *= 1.5  # (u·d, v·d, d) all 1.5 times: every anchor on the same pixel, 1.5 times as deep
+    with torch.no_grad():
+        a, b = model.encode(images, e2p)["occ_feat"], model.encode(images, far)["occ_feat"]
+        model.safe.layers[0].image_attn.ray = None
+        model.safe.layers[1].image_attn.ray = None
+        c, d = model.encode(images, e2p)["occ_feat"], model.encode(images, far)["occ_feat"]
+    assert torch.allclose(c, d, atol=1e-5)  # without the mix, depth along the ray changes nothing
+    assert float((a - b).abs().max()) > 1e-2
+
+
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_runtime_form_of_a_ray_depth_model_equals_the_reference(cameras):
+    model = _ray_model(cameras)
+    images = torch.randint(0, 256, (1, cameras, 128, 256, 3), dtype=torch.uint8)
+    e2p = _rig(cameras)
+    with torch.no_grad():
+        a, b = model.encode(images, e2p), runtime_form(model).encode(images, e2p)
+    err = float((a["occ_feat"] - b["occ_feat"]).abs().max() / a["occ_feat"].abs().max())
+    assert err < 1e-5
+
+
+def test_exported_encoder_of_a_ray_depth_model_runs_in_onnxruntime(tmp_path):
+    import onnxruntime as ort
+
+    from mcop_edge.export.graphs import graph_io
+    from mcop_edge.export.to_onnx import _export_graph
+
+    model = _ray_model()
+    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
+    session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
+    rig = _rig(1)[0].numpy()
+    occ, _ = session.run(None, {"images": images, "ego_to_pixel": rig})
+    with torch.no_grad():
+        ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0].numpy()
+    assert np.abs(occ - ref).max() / np.abs(ref).max() < 1e-4
