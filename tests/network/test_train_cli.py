@@ -223,6 +223,19 @@ def test_train_with_a_wider_backbone(tiny_bench, tmp_path):
     assert r.returncode == 2 and "--backbone-width" in r.stderr
 
 
+def test_train_with_ray_depth_learns_the_mix(tiny_bench, tmp_path):
+    out = tmp_path / "ray"
+    r = train_steps(tiny_bench, out, 2, "--ray-depth", "on")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.ray_depth and state["train"]["ray_depth"]
+    assert all(float(layer.image_attn.ray.out.weight.abs().max()) > 0 for layer in model.safe.layers)  # left zero
+    r = train_steps(tiny_bench, out, 3, "--resume")  # without it, another model
+    assert r.returncode == 2 and "ray_depth: True in the run, False now" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--ray-depth", "maybe")
+    assert r.returncode == 2 and "--ray-depth" in r.stderr
+
+
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     r = run("train", "--data", str(tmp_path), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "no index.json" in r.stderr
