@@ -229,7 +229,7 @@ def test_train_with_ray_depth_learns_the_mix(tiny_bench, tmp_path):
     assert r.returncode == 0, r.stderr
     model, state = load_model(out / "model.pt")
     assert model.cfg.ray_depth and state["train"]["ray_depth"]
-    assert all(float(layer.image_attn.ray.out.weight.abs().max()) > 0 for layer in model.safe.layers)  # left zero
+    assert all(float(layer.image_attn.ray.out.weight.detach().abs().max()) > 0 for layer in model.safe.layers)
     r = train_steps(tiny_bench, out, 3, "--resume")  # without it, another model
     assert r.returncode == 2 and "ray_depth: True in the run, False now" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--ray-depth", "maybe")
