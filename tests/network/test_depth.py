@@ -196,39 +196,50 @@ def _rig(cameras: int) -> torch.Tensor:
     return torch.tensor(np.array(mats), dtype=torch.float32)[None]
 
 
-@pytest.mark.parametrize("cameras", [1, 2])
-def test_runtime_form_of_a_depth_model_equals_the_reference(cameras):
-    model = _depth_model(cameras)
-    images = torch.randint(0, 256, (1, cameras, 128, 256, 3), dtype=torch.uint8)
-    e2p = _rig(cameras)
+def _runtime_form_error(model: MCOP, images: torch.Tensor, e2p: torch.Tensor) -> float:
+    """Relative error of the runtime form's voxel features against the reference's."""
     with torch.no_grad():
-        a, b = model.encode(images, e2p), runtime_form(model).encode(images, e2p)
-        plain = MCOP(network_config("tiny", num_cameras=cameras)).eval()
-        plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("depth.")})
-        c = plain.encode(images, e2p)
-    err = float((a["occ_feat"] - b["occ_feat"]).abs().max() / a["occ_feat"].abs().max())
-    assert err < 1e-5
-    assert float((a["occ_feat"] - c["occ_feat"]).abs().max()) > 1e-2  # the depth weighting changes the features
+        a, b = model.encode(images, e2p)["occ_feat"], runtime_form(model).encode(images, e2p)["occ_feat"]
+    return float((a - b).abs().max() / a.abs().max())
 
 
-def test_exported_encoder_of_a_depth_model_runs_in_onnxruntime_without_the_image_class_head(tmp_path):
-    import onnx
+def _exported_encoder_error(model: MCOP, path) -> float:
+    """Relative error of the exported encoder under onnxruntime against the reference, one camera."""
     import onnxruntime as ort
 
     from mcop_edge.export.graphs import graph_io
     from mcop_edge.export.to_onnx import _export_graph
 
-    model = _depth_model(image_classes=True)
-    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
-    names = [i.name for i in onnx.load(str(tmp_path / "encoder.onnx")).graph.initializer]
-    assert any("depth" in n for n in names) and not any("image_classes" in n for n in names)  # training only
-    session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], path, 17)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
     rig = _rig(1)[0].numpy()
     occ, _ = session.run(None, {"images": images, "ego_to_pixel": rig})
     with torch.no_grad():
         ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0].numpy()
-    assert np.abs(occ - ref).max() / np.abs(ref).max() < 1e-4
+    return float(np.abs(occ - ref).max() / np.abs(ref).max())
+
+
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_runtime_form_of_a_depth_model_equals_the_reference(cameras):
+    model = _depth_model(cameras)
+    images = torch.randint(0, 256, (1, cameras, 128, 256, 3), dtype=torch.uint8)
+    e2p = _rig(cameras)
+    assert _runtime_form_error(model, images, e2p) < 1e-5
+    with torch.no_grad():
+        plain = MCOP(network_config("tiny", num_cameras=cameras)).eval()
+        plain.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("depth.")})
+        a, c = model.encode(images, e2p), plain.encode(images, e2p)
+    assert float((a["occ_feat"] - c["occ_feat"]).abs().max()) > 1e-2  # the depth weighting changes the features
+
+
+def test_exported_encoder_of_a_depth_model_runs_in_onnxruntime_without_the_image_class_head(tmp_path):
+    import onnx
+
+    model = _depth_model(image_classes=True)
+    assert _exported_encoder_error(model, tmp_path / "encoder.onnx") < 1e-4
+    names = [i.name for i in onnx.load(str(tmp_path / "encoder.onnx")).graph.initializer]
+    assert any("depth" in n for n in names) and not any("image_classes" in n for n in names)  # training only
 
 
 def test_a_depth_head_without_attention_is_a_training_target_only(tmp_path):
@@ -298,27 +309,9 @@ def test_ray_depth_changes_what_queries_along_one_ray_read():
 
 @pytest.mark.parametrize("cameras", [1, 2])
 def test_runtime_form_of_a_ray_depth_model_equals_the_reference(cameras):
-    model = _ray_model(cameras)
     images = torch.randint(0, 256, (1, cameras, 128, 256, 3), dtype=torch.uint8)
-    e2p = _rig(cameras)
-    with torch.no_grad():
-        a, b = model.encode(images, e2p), runtime_form(model).encode(images, e2p)
-    err = float((a["occ_feat"] - b["occ_feat"]).abs().max() / a["occ_feat"].abs().max())
-    assert err < 1e-5
+    assert _runtime_form_error(_ray_model(cameras), images, _rig(cameras)) < 1e-5
 
 
 def test_exported_encoder_of_a_ray_depth_model_runs_in_onnxruntime(tmp_path):
-    import onnxruntime as ort
-
-    from mcop_edge.export.graphs import graph_io
-    from mcop_edge.export.to_onnx import _export_graph
-
-    model = _ray_model()
-    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
-    session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
-    images = np.random.default_rng(0).integers(0, 256, (1, 128, 256, 3), dtype=np.uint8)
-    rig = _rig(1)[0].numpy()
-    occ, _ = session.run(None, {"images": images, "ego_to_pixel": rig})
-    with torch.no_grad():
-        ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0].numpy()
-    assert np.abs(occ - ref).max() / np.abs(ref).max() < 1e-4
+    assert _exported_encoder_error(_ray_model(), tmp_path / "encoder.onnx") < 1e-4
