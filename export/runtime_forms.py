@@ -87,9 +87,11 @@ class FastVoxelImageAttention(nn.Module):
         valid = anchors_valid[0]  # [N, Q, A]
         index = torch.nonzero(valid.any(-1).any(0))[:, 0]  # [Qv]
         spare = index.new_zeros(1)
-        q = query[0].index_select(0, torch.cat([index, spare]))  # [Qv + 1, C]
+        picked = torch.cat([index, spare])  # [Qv + 1]
+        q = query[0].index_select(0, picked)  # [Qv + 1, C]
         seen = torch.cat([valid.index_select(1, index), valid.new_zeros(N, 1, A)], 1)  # [N, Qv + 1, A]
-        uv = anchors_uv[0].index_select(1, torch.cat([index, spare]))
+        sees = seen.any(-1)  # [N, Qv + 1]: the camera sees the query
+        uv = anchors_uv[0].index_select(1, picked)
         uv = torch.where(seen[..., None], uv, OUTSIDE)  # [N, Qv + 1, A, 2]; unseen anchors read zeros
         feat = torch.cat([q[None].expand(N, -1, -1), uv.flatten(2)], -1)  # [N, Qv + 1, C + 2A]
         grid = (feat @ self.grid_weight + self.grid_bias).clamp(-2.0, 2.0)  # [N, Qv + 1, H·L·A·P·2]
@@ -100,16 +102,16 @@ class FastVoxelImageAttention(nn.Module):
                                 align_corners=False)  # [N·L·H, c, Qv + 1, A·P]
         weights = weights.reshape(1, L * H, 1, -1, A * P)
         if anchors_weight is not None:  # per (camera, query, anchor), repeated over the points
-            w = anchors_weight[0].index_select(1, torch.cat([index, spare]))  # [N, Qv + 1, A]
+            w = anchors_weight[0].index_select(1, picked)  # [N, Qv + 1, A]
             weights = weights * w[:, None, None, :, :, None].expand(-1, -1, -1, -1, -1, P).reshape(N, 1, 1, -1, A * P)
         sampled = sampled.view(N, L * H, c, -1, A * P) * weights
         out = sampled.sum(-1).view(N, L, C, -1).sum(1)  # [N, C, Qv + 1]: channels (head, c)
         if self.ray is not None:  # a camera that does not see the query adds nothing, as in the reference
-            depth = anchors_depth[0].index_select(1, torch.cat([index, spare]))  # [N, Qv + 1, A]
-            out = self.ray(out.transpose(1, 2), depth) * seen.any(-1)[..., None]  # [N, Qv + 1, C]
+            depth = anchors_depth[0].index_select(1, picked)  # [N, Qv + 1, A]
+            out = self.ray(out.transpose(1, 2), depth) * sees[..., None]  # [N, Qv + 1, C]
             out = out.transpose(1, 2)  # [N, C, Qv + 1]
         if N > 1:  # the mean over the cameras that see the query
-            out = (out.sum(0) / seen.any(-1).sum(0).clamp(min=1)[None]).t()  # [Qv + 1, C]
+            out = (out.sum(0) / sees.sum(0).clamp(min=1)[None]).t()  # [Qv + 1, C]
         else:
             out = out[0].t()
         rows = torch.cat([index, spare + Q])  # the spare's result goes to row Q

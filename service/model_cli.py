@@ -86,8 +86,7 @@ def _add_train(sub) -> None:
                         "off, the depth head is only a training target of the backbone (not exported)")
     p.add_argument("--ray-depth", type=_on_off, default=False, metavar="on|off",
                    help="on: the image attention mixes what each camera's anchors sample with their depth along "
-                        "its rays, so voxels in front of a facade can tell themselves from it (docs/MODEL.md, "
-                        "\"Depth\"); off (default)")
+                        "its rays (docs/MODEL.md, \"Depth\"); off (default)")
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
