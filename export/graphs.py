@@ -41,7 +41,12 @@ class MaskGraph(nn.Module):
 class FusionGraph(nn.Module):
     """occ_feat [C, Z', Y', X'], received [C_bev, Y', X'], received_mask uint8 [Y', X'] → labels
     uint8 [X, Y, Z], confidence float32 [X, Y, Z] (softmax probability of the label), logits
-    float32 [X, Y, Z, classes]."""
+    float32 [classes, Z, Y, X].
+
+    onnxruntime runs every node of a graph whatever outputs a caller asks for, so the outputs are
+    made where they are cheap: the label and its confidence reduce over the classes of the head's
+    own layout, and only those two small volumes are transposed; the logits stay in the head's
+    layout (a Transpose of them to [X, Y, Z, classes] took a tenth of the graph)."""
 
     def __init__(self, model: MCOP) -> None:
         super().__init__()
@@ -50,9 +55,9 @@ class FusionGraph(nn.Module):
     def forward(self, occ_feat: torch.Tensor, received: torch.Tensor,
                 received_mask: torch.Tensor) -> tuple[torch.Tensor, ...]:
         logits = self.model.fuse(occ_feat[None], received[None], received_mask[None] > 0)[0]  # [classes, Z, Y, X]
-        logits = logits.permute(3, 2, 1, 0)  # [X, Y, Z, classes]
-        confidence, labels = torch.softmax(logits, -1).max(-1)
-        return labels.to(torch.uint8), confidence, logits
+        top, labels = logits.max(0)  # [Z, Y, X]
+        confidence = 1.0 / torch.exp(logits - top).sum(0)  # the label's softmax probability [Z, Y, X]
+        return labels.to(torch.uint8).permute(2, 1, 0), confidence.permute(2, 1, 0), logits
 
 
 def graph_io(model: MCOP) -> dict[str, tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]]:
@@ -74,7 +79,7 @@ def graph_io(model: MCOP) -> dict[str, tuple[tuple[TensorSpec, ...], tuple[Tenso
         "fusion": ((occ, TensorSpec("received", "float32", (Cb, Yq, Xq)),
                     TensorSpec("received_mask", "uint8", (Yq, Xq))),
                    (TensorSpec("labels", "uint8", (X, Y, Z)), TensorSpec("confidence", "float32", (X, Y, Z)),
-                    TensorSpec("logits", "float32", (X, Y, Z, K)))),
+                    TensorSpec("logits", "float32", (K, Z, Y, X)))),
     }
 
 

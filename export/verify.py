@@ -126,7 +126,7 @@ def stage_parity(model: MCOP, engine: Engine, images: np.ndarray, ego_to_pixel: 
         cells = rng.random(bev.shape[1:]) < 0.5
         received *= cells[None]
         logits_ref = model.fuse(ref["occ_feat"], torch.from_numpy(received)[None], torch.from_numpy(cells)[None])
-        logits_ref = logits_ref[0].permute(3, 2, 1, 0).numpy()  # [X, Y, Z, classes]
+        logits_ref = logits_ref[0].numpy()  # [classes, Z, Y, X], the graph's layout
     enc = engine.encode(images, ego_to_pixel)
     m = engine.mask(bev, altitude)
     fused = engine.fuse(occ, received, cells, ("labels", "logits"))
@@ -136,7 +136,7 @@ def stage_parity(model: MCOP, engine: Engine, images: np.ndarray, ego_to_pixel: 
         "quality_abs_err": float(np.abs(m["quality"] - m_ref["quality"][0].numpy()).max()),
         "support_agreement": float((m["support"] == m_ref["support"][0].numpy()).mean()),
         "logits_rel_err": rel_err(fused["logits"], logits_ref),
-        "label_agreement": float((fused["labels"] == logits_ref.argmax(-1)).mean()),
+        "label_agreement": float((fused["labels"] == logits_ref.argmax(0).transpose(2, 1, 0)).mean()),
     }
 
 
@@ -150,14 +150,14 @@ def chain_parity(model: MCOP, engine: Engine, frame: SwarmFrame) -> dict:
     for collaborate in (False, True):
         with torch.no_grad():
             ref = model(*args, collaborate=collaborate, wire=FP16_WIRE)
-        logits_ref = ref["logits"][0].permute(0, 4, 3, 2, 1).numpy()  # [K, X, Y, Z, classes]
+        logits_ref = ref["logits"][0].numpy()  # [K, classes, Z, Y, X], the graph's layout
         got = predict_swarm(engine, frame.images, frame.ego_to_pixel.astype(np.float32), frame.world_from_ego,
                             frame.altitude, collaborate, outputs=("labels", "logits"))
         labels = np.array([g["labels"] for g in got])
         logits = np.array([g["logits"] for g in got])
         key = "collaborative" if collaborate else "alone"
         out[f"{key}_logits_rel_err"] = rel_err(logits, logits_ref)
-        out[f"{key}_label_agreement"] = float((labels == logits_ref.argmax(-1)).mean())
+        out[f"{key}_label_agreement"] = float((labels == logits_ref.argmax(1).transpose(0, 3, 2, 1)).mean())
         if collaborate:
             cells_ref = ref["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'] in ego-major order
             cells = np.concatenate([g["cells"] for g in got])

@@ -97,7 +97,7 @@ class Engine:
     def fuse(self, occ_feat: np.ndarray, received: np.ndarray, received_mask: np.ndarray,
              outputs: tuple[str, ...] = ("labels", "confidence")) -> dict[str, np.ndarray]:
         """occ_feat [C, Z', Y', X'], the aggregated peer features [C_bev, Y', X'] and their cell mask
-        [Y', X'] → labels uint8 [X, Y, Z], confidence float32 [X, Y, Z] (and `logits` [X, Y, Z, classes]
+        [Y', X'] → labels uint8 [X, Y, Z], confidence float32 [X, Y, Z] (and `logits` [classes, Z, Y, X]
         when asked for)."""
         return self._run("fusion", {"occ_feat": occ_feat, "received": received,
                                     "received_mask": np.asarray(received_mask).astype(np.uint8)}, outputs)

@@ -135,6 +135,23 @@ def test_graph_chain_equals_torch_forward(exported, checkpoint, val_bench):
     assert _swarm_parity(model, Engine(out), frame) >= 0.999
 
 
+def test_fusion_labels_and_confidence_are_those_of_its_logits(exported):
+    """labels [X, Y, Z] are the argmax and confidence the softmax probability of the logits
+    [classes, Z, Y, X] the same run returns (numpy here, the graph reduces them in its own way)."""
+    engine = Engine(exported[0], EngineOptions(warmup=False))
+    rng = np.random.default_rng(5)
+    occ = rng.standard_normal((64, 4, 32, 32)).astype(np.float32)
+    cells = rng.random((32, 32)) < 0.5
+    received = rng.standard_normal((8, 32, 32)).astype(np.float32) * cells
+    got = engine.fuse(occ, received, cells, ("labels", "confidence", "logits"))
+    logits = got["logits"].astype(np.float64)
+    assert logits.shape == (7, 16, 64, 64) and got["labels"].shape == got["confidence"].shape == (64, 64, 16)
+    p = np.exp(logits - logits.max(0)) / np.exp(logits - logits.max(0)).sum(0)  # softmax over the classes
+    assert np.array_equal(got["labels"], logits.argmax(0).transpose(2, 1, 0).astype(np.uint8))
+    assert np.abs(got["confidence"] - p.max(0).transpose(2, 1, 0)).max() < 1e-6
+    assert got["confidence"].min() >= 1 / 7 - 1e-6 and got["confidence"].max() <= 1 + 1e-6
+
+
 def test_bundled_model_graphs_match_its_checkpoint(val_bench):
     model, _ = load_model(BUNDLED / "model.pt")
     engine = Engine(BUNDLED)
