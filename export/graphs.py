@@ -46,7 +46,7 @@ class FusionGraph(nn.Module):
     onnxruntime runs every node of a graph whatever outputs a caller asks for, so the outputs are
     made where they are cheap: the label and its confidence reduce over the classes of the head's
     own layout, and only those two small volumes are transposed; the logits stay in the head's
-    layout (a Transpose of them to [X, Y, Z, classes] took a tenth of the graph)."""
+    layout (a Transpose of them to [X, Y, Z, classes] took about 9 % of its kernel time)."""
 
     def __init__(self, model: MCOP) -> None:
         super().__init__()

@@ -18,7 +18,7 @@ import onnx
 import torch
 
 from mcop_edge.models.data.frame import SwarmFrame
-from mcop_edge.models.network.mcop import MCOP
+from mcop_edge.models.network.mcop import MCOP, labels_xyz
 from mcop_edge.models.network.wire import FP16_WIRE
 from mcop_edge.runtime import geometry as geo
 from mcop_edge.runtime.engine import Engine
@@ -126,6 +126,7 @@ def stage_parity(model: MCOP, engine: Engine, images: np.ndarray, ego_to_pixel: 
         cells = rng.random(bev.shape[1:]) < 0.5
         received *= cells[None]
         logits_ref = model.fuse(ref["occ_feat"], torch.from_numpy(received)[None], torch.from_numpy(cells)[None])
+        labels_ref = labels_xyz(logits_ref[0]).numpy()  # [X, Y, Z]
         logits_ref = logits_ref[0].numpy()  # [classes, Z, Y, X], the graph's layout
     enc = engine.encode(images, ego_to_pixel)
     m = engine.mask(bev, altitude)
@@ -136,7 +137,7 @@ def stage_parity(model: MCOP, engine: Engine, images: np.ndarray, ego_to_pixel: 
         "quality_abs_err": float(np.abs(m["quality"] - m_ref["quality"][0].numpy()).max()),
         "support_agreement": float((m["support"] == m_ref["support"][0].numpy()).mean()),
         "logits_rel_err": rel_err(fused["logits"], logits_ref),
-        "label_agreement": float((fused["labels"] == logits_ref.argmax(0).transpose(2, 1, 0)).mean()),
+        "label_agreement": float((fused["labels"] == labels_ref).mean()),
     }
 
 
@@ -150,6 +151,7 @@ def chain_parity(model: MCOP, engine: Engine, frame: SwarmFrame) -> dict:
     for collaborate in (False, True):
         with torch.no_grad():
             ref = model(*args, collaborate=collaborate, wire=FP16_WIRE)
+        labels_ref = labels_xyz(ref["logits"][0]).numpy()  # [K, X, Y, Z]
         logits_ref = ref["logits"][0].numpy()  # [K, classes, Z, Y, X], the graph's layout
         got = predict_swarm(engine, frame.images, frame.ego_to_pixel.astype(np.float32), frame.world_from_ego,
                             frame.altitude, collaborate, outputs=("labels", "logits"))
@@ -157,7 +159,7 @@ def chain_parity(model: MCOP, engine: Engine, frame: SwarmFrame) -> dict:
         logits = np.array([g["logits"] for g in got])
         key = "collaborative" if collaborate else "alone"
         out[f"{key}_logits_rel_err"] = rel_err(logits, logits_ref)
-        out[f"{key}_label_agreement"] = float((labels == logits_ref.argmax(1).transpose(0, 3, 2, 1)).mean())
+        out[f"{key}_label_agreement"] = float((labels == labels_ref).mean())
         if collaborate:
             cells_ref = ref["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'] in ego-major order
             cells = np.concatenate([g["cells"] for g in got])

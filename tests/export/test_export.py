@@ -146,7 +146,8 @@ def test_fusion_labels_and_confidence_are_those_of_its_logits(exported):
     got = engine.fuse(occ, received, cells, ("labels", "confidence", "logits"))
     logits = got["logits"].astype(np.float64)
     assert logits.shape == (7, 16, 64, 64) and got["labels"].shape == got["confidence"].shape == (64, 64, 16)
-    p = np.exp(logits - logits.max(0)) / np.exp(logits - logits.max(0)).sum(0)  # softmax over the classes
+    e = np.exp(logits - logits.max(0))
+    p = e / e.sum(0)  # softmax over the classes
     assert np.array_equal(got["labels"], logits.argmax(0).transpose(2, 1, 0).astype(np.uint8))
     assert np.abs(got["confidence"] - p.max(0).transpose(2, 1, 0)).max() < 1e-6
     assert got["confidence"].min() >= 1 / 7 - 1e-6 and got["confidence"].max() <= 1 + 1e-6
