@@ -88,6 +88,9 @@ def export(cfg: ExportConfig, log=print) -> dict:
                          "(mIoU alone and with peers)")
     start = time.perf_counter()
     model, state = load_model(cfg.checkpoint)
+    if model.cfg.line_of_sight:  # a measured lever first (docs/MODEL.md); the graphs do not carry los_feat yet
+        raise ValueError(f"{cfg.checkpoint} was trained with --line-of-sight on, which the ONNX graphs do not "
+                         "carry yet (docs/MODEL.md, \"Line of sight\"); evaluate it with mcop-edge eval --checkpoint")
     val = _dataset(cfg.data, "val", ModelInput.of(model.cfg)) if cfg.data else None
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -45,6 +45,7 @@ class TrainConfig:
     depth_attention: bool = True  # with depth_bins; False: the depth head is a training target only
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
+    line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
     image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
@@ -133,7 +134,7 @@ def build_model(cfg: TrainConfig) -> MCOP:
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
                          depth_attention=cfg.depth_attention, image_classes=cfg.image_classes,
-                         ray_depth=cfg.ray_depth, **overrides)
+                         ray_depth=cfg.ray_depth, line_of_sight=cfg.line_of_sight, **overrides)
     return MCOP(net)
 
 

@@ -87,6 +87,9 @@ def _add_train(sub) -> None:
     p.add_argument("--ray-depth", type=_on_off, default=False, metavar="on|off",
                    help="on: the image attention mixes what each camera's anchors sample with their depth along "
                         "its rays (docs/MODEL.md, \"Depth\"); off (default)")
+    p.add_argument("--line-of-sight", type=_on_off, default=False, metavar="on|off",
+                   help="on: every voxel of the output grid samples the camera features at its own projection and "
+                        "depth, for the decoder (docs/MODEL.md, \"Line of sight\"; not exportable yet); off (default)")
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
@@ -147,6 +150,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, ray_depth=args.ray_depth,
+                         line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width,
                          query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
                          affinity=args.affinity,

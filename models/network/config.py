@@ -36,6 +36,7 @@ class MCOPConfig:
     # an auxiliary target of the backbone (training only, like image_classes, and not exported)
     depth_attention: bool = True
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (depth.py, RayDepthMix)
+    line_of_sight: bool = False  # each output voxel samples the stride-8 map for the decoder (line_of_sight.py)
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
     compress: str = "aar"  # aar | avg | conv | none
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)

@@ -16,6 +16,7 @@ from .config import MCOPConfig
 from .depth import DepthHead
 from .dmpg import DMPG
 from .image_aux import ImageClassHead
+from .line_of_sight import LineOfSight
 from .safe import SAFE, SAFEConfig
 from .wire import WireConfig, transmit
 
@@ -42,6 +43,7 @@ class MCOP(nn.Module):
         scale = (cfg.query_downsample[2], cfg.query_downsample[1], cfg.query_downsample[0])  # (z, y, x)
         self.cafi = CAFI(cfg.embed_dims, self.aar.out_channels, q.shape[2], scale, cfg.lift_channels,
                          cfg.fuse_channels, cfg.decoder_channels)
+        self.los = LineOfSight(cfg.output_grid, cfg.embed_dims, self.cafi.out_channels) if cfg.line_of_sight else None
         self.head = OccupancyHead(self.cafi.out_channels, cfg.num_classes, cfg.head_hidden)
         self.register_buffer("mean", torch.tensor(cfg.image_mean).view(1, 3, 1, 1) * 255.0, persistent=False)
         self.register_buffer("std", torch.tensor(cfg.image_std).view(1, 3, 1, 1) * 255.0, persistent=False)
@@ -49,9 +51,10 @@ class MCOP(nn.Module):
     # ---- the three stages (the export cuts exactly here) ------------------------------------------
     def encode(self, images: torch.Tensor, ego_to_pixel: torch.Tensor) -> dict[str, torch.Tensor]:
         """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
-        bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X'], and with their heads
-        depth_logits [B, N, bins + 1, h0, w0] and image_class_logits [B, N, classes, h0, w0] on the
-        stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat)."""
+        bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X'], with `line_of_sight` los_feat
+        [B, C_dec, Z, Y, X] (the output grid's own samples of the image, for `fuse`), and with their
+        heads depth_logits [B, N, bins + 1, h0, w0] and image_class_logits [B, N, classes, h0, w0] on
+        the stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat)."""
         B, N, H, W, _ = images.shape
         # contiguous: a channels-last-strided input makes torch 2.13's CPU conv backward segfault
         x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float().contiguous()  # [B·N, 3, H, W]
@@ -63,6 +66,8 @@ class MCOP(nn.Module):
         occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_max, sharpness)
         bev, occ_logits = self.aar(occ)
         out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
+        if self.los is not None:
+            out["los_feat"] = self.los(feats[0], ego_to_pixel.float(), (W, H))
         if depth is not None:
             out["depth_logits"] = depth.unflatten(0, (B, N))
         if self.image_classes is not None:
@@ -73,10 +78,15 @@ class MCOP(nn.Module):
         """bev_feat [B, C_bev, Y', X'], altitude [B] m → quality, support, request [B, Y', X']."""
         return self.dmpg(bev_feat, altitude)
 
-    def fuse(self, occ_feat: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor) -> torch.Tensor:
-        """occ_feat, the aggregated received BEV [B, C_bev, Y', X'] and its cell mask [B, Y', X'] →
-        class logits [B, classes, Z, Y, X]."""
-        return self.head(self.cafi(occ_feat, received, received_mask))
+    def fuse(self, occ_feat: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor,
+             los_feat: torch.Tensor | None = None) -> torch.Tensor:
+        """occ_feat, the aggregated received BEV [B, C_bev, Y', X'] and its cell mask [B, Y', X'] (and
+        with `line_of_sight`, `encode`'s los_feat [B, C_dec, Z, Y, X]) → class logits [B, classes, Z, Y, X]."""
+        if (los_feat is None) != (self.los is None):
+            raise ValueError("fuse takes encode's los_feat exactly when the model has line_of_sight "
+                             f"(line_of_sight={self.cfg.line_of_sight})")
+        x = self.cafi(occ_feat, received, received_mask)  # [B, C_dec, Z, Y, X]
+        return self.head(x if los_feat is None else x + los_feat)
 
     # ---- training: the whole swarm ----------------------------------------------------------------
     def forward(self, images: torch.Tensor, ego_to_pixel: torch.Tensor, world_from_ego: torch.Tensor,
@@ -124,8 +134,9 @@ class MCOP(nn.Module):
             cells_sent += cells
         # every ego fused in one batch: [B·K] runs the 3-D convolutions far faster than K calls of B; in
         # training CAFI's batch norms then take their statistics over the K egos (docs/MODEL.md, CAFI)
+        los = enc["los_feat"].flatten(0, 1) if "los_feat" in enc else None  # [B·K, C_dec, Z, Y, X]
         logits = self.fuse(occ.flatten(0, 1), torch.stack(received, 1).flatten(0, 1),  # [B·K, C_bev, Y', X']
-                           torch.stack(received_mask, 1).flatten(0, 1)).unflatten(0, (B, K))  # [B·K, Y', X']
+                           torch.stack(received_mask, 1).flatten(0, 1), los).unflatten(0, (B, K))  # [B·K, Y', X']
         return {"logits": logits,
                 "occupancy_logits": enc["occupancy_logits"],
                 "perception_logits": masks["perception_logits"],

@@ -236,6 +236,24 @@ def test_train_with_ray_depth_learns_the_mix(tiny_bench, tmp_path):
     assert r.returncode == 2 and "--ray-depth" in r.stderr
 
 
+def test_train_with_line_of_sight_learns_it_and_export_says_it_cannot_carry_it(tiny_bench, tmp_path):
+    out = tmp_path / "los"
+    r = train_steps(tiny_bench, out, 2, "--line-of-sight", "on")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.line_of_sight and state["train"]["line_of_sight"]
+    assert float(model.los.out.weight.detach().abs().max()) > 0  # it starts at zero: trained
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    r = train_steps(tiny_bench, out, 3, "--resume")  # without it, another model
+    assert r.returncode == 2 and "line_of_sight: True in the run, False now" in r.stderr
+    r = run("export", "--checkpoint", str(out / "model.pt"), "--out", str(tmp_path / "graphs"))
+    assert r.returncode == 2 and "--line-of-sight on" in r.stderr and not (tmp_path / "graphs").exists()
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--line-of-sight", "yes please")
+    assert r.returncode == 2 and "--line-of-sight" in r.stderr
+
+
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     r = run("train", "--data", str(tmp_path), "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "no index.json" in r.stderr
