@@ -4,12 +4,12 @@ Cao and de Charette 2022, here beside SAFE instead of in place of it).
 SAFE's voxel queries live on the coarse query grid: one query stands for 2 × 2 × 4 output voxels
 (3.125 m × 3.125 m × 6.4 m in the tiny preset), and CAFI's transposed convolutions must guess from
 its one feature vector which of the four heights inside it hold the roof. On the benchmark that is
-where building precision falls (docs/MODEL.md, "Where the errors lie": alone, 44–57 % below 9.6 m
-and 10–39 % from 9.6 to 22.4 m). Here every voxel of the *output* grid projects its centre into every camera and
-samples the stride-8 feature map there, bilinearly: a voxel above a roof lands on a pixel that
-shows what lies behind the building, a voxel on the roof on the roof. With the voxel's camera depth
-beside what it samples, a small per-voxel layer turns that into features added to the decoder's
-output before the head:
+where building precision falls (docs/MODEL.md, "Line of sight": alone, 44–57 % below 9.6 m and
+10–39 % from 9.6 to 22.4 m). Here every voxel of the *output* grid projects its centre into every
+camera and samples the stride-8 feature map there, bilinearly: a voxel above a roof lands on a
+pixel that shows what lies behind the building, a voxel on the roof on the roof. With the voxel's
+camera depth beside what it samples, a small per-voxel layer turns that into features added to
+the decoder's output before the head:
 
     los(v) = mean over the cameras that see v of  W2 · ReLU(P·f(uv) + w·d / 100 m) + b2
 
@@ -30,7 +30,7 @@ from mcop_edge.runtime.grid import EgoGrid
 from .depth import RAY_DEPTH_SCALE
 from .safe import anchor_points, level_scale, project_anchors
 
-LOS_HIDDEN = 16  # channels sampled per voxel and of the per-voxel MLP
+LOS_HIDDEN = 16  # channels sampled per voxel: the hidden layer of the per-voxel MLP
 
 
 class LineOfSight(nn.Module):
@@ -41,8 +41,7 @@ class LineOfSight(nn.Module):
         self.shape = grid.shape  # (X, Y, Z)
         self.register_buffer("centres", anchor_points(grid, 1), persistent=False)  # [V, 1, 3], z-major
         self.proj = nn.Conv2d(channels, hidden, 1)  # P, b1
-        self.depth = nn.Parameter(torch.zeros(hidden))  # w
-        nn.init.normal_(self.depth, std=1.0)
+        self.depth = nn.Parameter(torch.randn(hidden))  # w: a different ramp in depth per hidden channel
         self.out = nn.Linear(hidden, out_channels)  # W2, b2
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
