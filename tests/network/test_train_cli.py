@@ -223,35 +223,34 @@ def test_train_with_a_wider_backbone(tiny_bench, tmp_path):
     assert r.returncode == 2 and "--backbone-width" in r.stderr
 
 
-def test_train_with_ray_depth_learns_the_mix(tiny_bench, tmp_path):
-    out = tmp_path / "ray"
-    r = train_steps(tiny_bench, out, 2, "--ray-depth", "on")
+def _trained_with(bench, tmp_path, flag: str, field: str):
+    """Two steps with `flag on`: the checkpoint says so, a resume without it is another model, and a
+    bad value is refused. Returns the run folder and its model."""
+    out = tmp_path / field
+    r = train_steps(bench, out, 2, flag, "on")
     assert r.returncode == 0, r.stderr
     model, state = load_model(out / "model.pt")
-    assert model.cfg.ray_depth and state["train"]["ray_depth"]
+    assert getattr(model.cfg, field) and state["train"][field]
+    r = train_steps(bench, out, 3, "--resume")  # without it, another model
+    assert r.returncode == 2 and f"{field}: True in the run, False now" in r.stderr
+    r = run("train", "--data", bench["out"], "--out", str(tmp_path / "x"), flag, "yes please")
+    assert r.returncode == 2 and flag in r.stderr
+    return out, model
+
+
+def test_train_with_ray_depth_learns_the_mix(tiny_bench, tmp_path):
+    _, model = _trained_with(tiny_bench, tmp_path, "--ray-depth", "ray_depth")
     assert all(float(layer.image_attn.ray.out.weight.detach().abs().max()) > 0 for layer in model.safe.layers)
-    r = train_steps(tiny_bench, out, 3, "--resume")  # without it, another model
-    assert r.returncode == 2 and "ray_depth: True in the run, False now" in r.stderr
-    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--ray-depth", "maybe")
-    assert r.returncode == 2 and "--ray-depth" in r.stderr
 
 
 def test_train_with_line_of_sight_learns_it_and_export_says_it_cannot_carry_it(tiny_bench, tmp_path):
-    out = tmp_path / "los"
-    r = train_steps(tiny_bench, out, 2, "--line-of-sight", "on")
-    assert r.returncode == 0, r.stderr
-    model, state = load_model(out / "model.pt")
-    assert model.cfg.line_of_sight and state["train"]["line_of_sight"]
+    out, model = _trained_with(tiny_bench, tmp_path, "--line-of-sight", "line_of_sight")
     assert float(model.los.out.weight.detach().abs().max()) > 0  # it starts at zero: trained
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
             "--max-frames", "1", "--quiet")
     assert r.returncode == 0, r.stderr
-    r = train_steps(tiny_bench, out, 3, "--resume")  # without it, another model
-    assert r.returncode == 2 and "line_of_sight: True in the run, False now" in r.stderr
     r = run("export", "--checkpoint", str(out / "model.pt"), "--out", str(tmp_path / "graphs"))
     assert r.returncode == 2 and "--line-of-sight on" in r.stderr and not (tmp_path / "graphs").exists()
-    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--line-of-sight", "yes please")
-    assert r.returncode == 2 and "--line-of-sight" in r.stderr
 
 
 def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
