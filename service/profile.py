@@ -284,22 +284,22 @@ def _operator_profiles(run: ModelRun, options: EngineOptions,
     FLOPs). FLOPs need per-node shapes, so when another provider ran the graphs they come from one
     run of the same graphs on the CPU provider."""
     with tempfile.TemporaryDirectory(prefix="mcop-profile-") as tmp:
-        ops = _profiled(run, options, cfg.op_runs, f"{tmp}/run-")
+        ops = _profiled(run, options, cfg.op_runs, f"{tmp}/run-", cfg.top)
         if run.engine.providers[0] == CPU:
             return ops, ops
         cpu = EngineOptions(providers=(CPU,), intra_op_threads=options.intra_op_threads, warmup=False,
                             graphs_for=run.engine.providers[0])
-        return ops, _profiled(run, cpu, 1, f"{tmp}/cpu-")
+        return ops, _profiled(run, cpu, 1, f"{tmp}/cpu-", cfg.top)
 
 
-def _profiled(run: ModelRun, options: EngineOptions, runs: int, prefix: str) -> dict[str, GraphProfile]:
+def _profiled(run: ModelRun, options: EngineOptions, runs: int, prefix: str, top: int) -> dict[str, GraphProfile]:
     from dataclasses import replace
 
     engine = Engine(run.folder, replace(options, profile_prefix=prefix, check_sha256=False))
     shadow = ModelRun(run.folder, engine, run.inputs, run.cfg, 0.0, 0.0, peers=run.peers)
     for _ in range(runs):
         shadow.chain(record=False)
-    return {g: summarise(read_records(engine.sessions[g].end_profiling()), runs) for g in GRAPH_NAMES}
+    return {g: summarise(read_records(engine.sessions[g].end_profiling()), runs, top) for g in GRAPH_NAMES}
 
 
 def _transmissions(run: ModelRun, cfg: ProfileConfig) -> dict:

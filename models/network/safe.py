@@ -80,10 +80,33 @@ def level_scale(image_size: tuple[int, int], level_shapes: list[tuple[int, int]]
     return torch.tensor(rows, dtype=torch.float32)
 
 
+def seen_queries(anchors_valid: torch.Tensor) -> torch.Tensor:
+    """The queries some camera of each swarm member sees, for anchors_valid [B, N, Q, A]: index
+    [B, Q'] into Q, Q' the most that one member sees (at least 1). Each row holds its member's seen
+    queries first, in order, then unseen ones as padding, so the padding's anchors are all invalid."""
+    seen = anchors_valid.any(-1).any(1)  # [B, Q]
+    # on the meta device (shapes only, nothing to count) every query is kept
+    width = seen.shape[1] if seen.is_meta else max(int(seen.sum(1).max()), 1)
+    return torch.sort((~seen).to(torch.uint8), dim=1, stable=True).indices[:, :width]  # [B, Q']
+
+
+def _take(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x [B, N, Q, ...] at index [B, Q'] along Q → [B, N, Q', ...]."""
+    B, N = x.shape[:2]
+    idx = index.view(B, 1, -1, *([1] * (x.dim() - 3))).expand(B, N, -1, *x.shape[3:])
+    return x.gather(2, idx)
+
+
 class VoxelImageAttention(nn.Module):
     """Each voxel query samples every camera's multi-scale features around the projections of its
     anchors; anchors a camera does not see get zero weight, and the result is averaged over the
-    cameras that see at least one anchor (cameras that see none contribute nothing)."""
+    cameras that see at least one anchor (cameras that see none contribute nothing).
+
+    Only the queries that some camera of their swarm member sees are sampled (`seen_queries`): for
+    the rest every weight is masked, so they get exactly zero before `output_proj`, and no gradient
+    through the sampling. One oblique camera sees about a third of the queries, so this is the same
+    function, and the same gradients, for about a third of the sampling's work in training.
+    """
 
     def __init__(self, cfg: SAFEConfig) -> None:
         super().__init__()
@@ -108,6 +131,20 @@ class VoxelImageAttention(nn.Module):
         [B, N, Q, A]; feats: per level [B·N, C, h, w]; scale [L, 2] from `level_scale`;
         anchors_weight [B, N, Q, A] scales what each anchor samples (depth.py), None: 1;
         anchors_depth [B, N, Q, A] camera z in m, read with `ray_depth` only. Returns [B, Q, C]."""
+        B, Q, C = query.shape
+        index = seen_queries(anchors_valid)  # [B, Q']
+        q = query.gather(1, index[..., None].expand(-1, -1, C))  # [B, Q', C]
+        valid = _take(anchors_valid, index)  # [B, N, Q', A]; the padding's are all False
+        weight = None if anchors_weight is None else _take(anchors_weight, index)
+        depth = None if anchors_depth is None else _take(anchors_depth, index)
+        out = self._sample(q, _take(anchors_uv, index), valid, feats, scale, weight, depth)  # [B, Q', C]
+        full = query.new_zeros(B, Q, C).scatter(1, index[..., None].expand(-1, -1, C), out)  # unseen: 0
+        return self.output_proj(full)
+
+    def _sample(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
+                feats: list[torch.Tensor], scale: torch.Tensor, anchors_weight: torch.Tensor | None,
+                anchors_depth: torch.Tensor | None) -> torch.Tensor:
+        """`forward` for the queries given, before `output_proj`: [B, Q, C]."""
         cfg = self.cfg
         B, Q, C = query.shape
         N = anchors_uv.shape[1]
@@ -127,8 +164,7 @@ class VoxelImageAttention(nn.Module):
         if self.ray is not None:
             out = self.ray(out, anchors_depth)  # [B, N, Q, C]
         cams = anchors_valid.any(-1).to(query.dtype)  # [B, N, Q]: camera sees the query
-        out = (out * cams[..., None]).sum(1) / cams.sum(1).clamp(min=1.0)[..., None]  # [B, Q, C]
-        return self.output_proj(out)
+        return (out * cams[..., None]).sum(1) / cams.sum(1).clamp(min=1.0)[..., None]  # [B, Q, C]
 
 
 class CrossVoxelAttention(nn.Module):

@@ -12,6 +12,7 @@ from mcop_edge.models.network.safe import (
     anchor_points,
     level_scale,
     project_anchors,
+    seen_queries,
 )
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.grid import EgoGrid
@@ -71,6 +72,49 @@ def test_a_camera_that_sees_nothing_contributes_nothing():
     assert torch.allclose(both, only0, atol=1e-5)  # the average is over cameras that see the query
     none = via(query, uv, torch.zeros_like(valid), feats, ONE)
     assert torch.allclose(none, via.output_proj.bias.expand_as(none), atol=1e-6)
+
+
+def test_seen_queries_puts_each_members_seen_queries_first_in_order():
+    valid = torch.zeros(2, 2, 6, 3, dtype=torch.bool)  # B=2 members, N=2 cameras, Q=6, A=3
+    valid[0, 0, 4, 1] = True
+    valid[0, 1, 1, 2] = True  # member 0: queries 1 and 4, each by one camera
+    valid[1, 1, [0, 2, 5], 0] = True  # member 1: queries 0, 2 and 5
+    assert seen_queries(valid).tolist() == [[1, 4, 0], [0, 2, 5]]  # member 0's third: an unseen query as padding
+    assert seen_queries(torch.zeros(1, 1, 6, 3, dtype=torch.bool)).shape == (1, 1)  # nothing seen: one padding
+
+
+@pytest.mark.parametrize("ray_depth", [False, True])
+def test_sampling_only_the_seen_queries_is_the_function_and_gradients_of_sampling_all(ray_depth):
+    torch.manual_seed(0)
+    cfg = SAFEConfig(query_grid=GRID, embed_dims=16, num_heads=2, num_levels=2, ray_depth=ray_depth)
+    via = VoxelImageAttention(cfg)
+    for p in via.parameters():  # not the zero inits: offsets, weights and the ray mix depend on the query
+        torch.nn.init.normal_(p, std=0.3)
+    B, N, Q = 2, 2, 128
+    query = torch.randn(B, Q, 16, requires_grad=True)
+    feats = [torch.randn(B * N, 16, 4, 8, requires_grad=True), torch.randn(B * N, 16, 2, 4, requires_grad=True)]
+    uv = torch.rand(B, N, Q, 4, 2)
+    valid = torch.rand(B, N, Q, 4) < torch.tensor([0.05, 0.3]).view(B, 1, 1, 1)  # members see different shares
+    weight, depth = torch.rand(B, N, Q, 4), torch.rand(B, N, Q, 4) * 100
+    counts = valid.any(-1).any(1).sum(1)
+    assert 0 < counts.min() < counts.max() < Q and seen_queries(valid).shape == (B, counts.max())  # with padding
+
+    def grads(out):
+        via.zero_grad()
+        for t in [query, *feats]:
+            t.grad = None
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        return [t.grad.clone() for t in [query, *feats]] + [p.grad.clone() for p in via.parameters()]
+
+    compact = via(query, uv, valid, feats, torch.ones(2, 2), weight, depth)
+    g_compact = grads(compact)
+    every = via.output_proj(via._sample(query, uv, valid, feats, torch.ones(2, 2), weight, depth))  # all Q sampled
+    g_every = grads(every)
+    assert torch.allclose(compact, every, atol=1e-5)
+    unseen = ~valid.any(-1).any(1)  # [B, Q]
+    assert torch.equal(compact[unseen], via.output_proj.bias.expand(int(unseen.sum()), -1))
+    for a, b in zip(g_compact, g_every):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
 
 
 def test_safe_shapes_and_gradients_reach_queries_and_features():

@@ -45,8 +45,8 @@ def test_profile_of_the_bundled_model_reports_every_field(val_bench, tmp_path):
     shutil.copytree(MODELS, copy, ignore=shutil.ignore_patterns("model.pt", "sweep", "log.jsonl"))
     out, trace = tmp_path / "p.json", tmp_path / "trace.json"
     r = subprocess.run(CLI + ["--models", MODELS, str(copy), "--runs", "3", "--warmup", "1", "--op-runs", "2",
-                              "--threads", "2", "--data", val_bench["out"], "--json", str(out), "--trace", str(trace),
-                              "--quiet"], capture_output=True, text=True, timeout=600)
+                              "--top", "10", "--threads", "2", "--data", val_bench["out"], "--json", str(out),
+                              "--trace", str(trace), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "p50 ms" in r.stdout and "end to end" in r.stdout and "top operators" in r.stdout
     report = json.loads(out.read_text())
@@ -63,8 +63,9 @@ def test_profile_of_the_bundled_model_reports_every_field(val_bench, tmp_path):
         for g in ("encoder", "mask", "fusion"):
             x = m["graphs"][g]
             assert x["dense_gflop"] > 0 and x["floor_ms"] > 0 and x["p50_over_floor"] > 1
-            assert x["top_ops"] and 0.99 < sum(o["share"] for o in x["top_ops"]) <= 1.0 + 1e-9 or len(x["top_ops"]) == 8
-            assert x["top_nodes"] and x["cold_start_s"] >= 0
+            shares = sum(o["share"] for o in x["top_ops"])
+            assert x["top_ops"] and 0.99 < shares <= 1.0 + 1e-9 or len(x["top_ops"]) == 10
+            assert len(x["top_nodes"]) == 10 and x["cold_start_s"] >= 0  # --top sets the nodes listed too
         t = m["bytes_per_transmission"]
         assert len(t["fp16"]["per_peer"]) == 3 and t["int8"]["mean"] <= t["fp16"]["mean"]
         assert m["rss_after_load_mib"] > 0 and 0 <= m["overhead_share_p50"] < 1
