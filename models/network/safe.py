@@ -133,12 +133,13 @@ class VoxelImageAttention(nn.Module):
         anchors_depth [B, N, Q, A] camera z in m, read with `ray_depth` only. Returns [B, Q, C]."""
         B, Q, C = query.shape
         index = seen_queries(anchors_valid)  # [B, Q']
-        q = query.gather(1, index[..., None].expand(-1, -1, C))  # [B, Q', C]
+        rows = index[..., None].expand(-1, -1, C)  # [B, Q', C]
+        q = query.gather(1, rows)  # [B, Q', C]
         valid = _take(anchors_valid, index)  # [B, N, Q', A]; the padding's are all False
         weight = None if anchors_weight is None else _take(anchors_weight, index)
         depth = None if anchors_depth is None else _take(anchors_depth, index)
         out = self._sample(q, _take(anchors_uv, index), valid, feats, scale, weight, depth)  # [B, Q', C]
-        full = query.new_zeros(B, Q, C).scatter(1, index[..., None].expand(-1, -1, C), out)  # unseen: 0
+        full = query.new_zeros(B, Q, C).scatter(1, rows, out)  # [B, Q, C]; unseen: 0
         return self.output_proj(full)
 
     def _sample(self, query: torch.Tensor, anchors_uv: torch.Tensor, anchors_valid: torch.Tensor,
