@@ -5,6 +5,7 @@ camera image is the one the model saw."""
 
 import io
 import json
+import re
 import time
 from pathlib import Path
 
@@ -26,16 +27,35 @@ from .foxglove_client import FoxgloveClient  # noqa: E402
 TOPICS = ["/uav1/tf", "/uav1/labels", "/uav1/request", "/uav1/support", "/uav1/received", "/uav1/camera", "/uav1/peers"]
 
 
+def foxglove_port(url: str) -> int:
+    """The port a daemon's Foxglove server bound, from its /v1/info."""
+    info = json.loads(get(url + "/v1/info")[1])
+    assert info["foxglove"]["host"] == "127.0.0.1", info["foxglove"]
+    return info["foxglove"]["port"]
+
+
+def relay_port_from_log(proc, log: Path, timeout: float = 30.0) -> int:
+    """The port `foxglove-relay --port 0` bound, from the line it prints once its server is up."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        found = re.search(r"ws://127\.0\.0\.1:(\d+) relays", log.read_text())
+        if found:
+            return int(found.group(1))
+        assert proc.poll() is None, f"the relay exited with {proc.returncode}: {log.read_text()}"
+        time.sleep(0.1)
+    raise AssertionError(f"the relay did not come up in {timeout:g} s: {log.read_text()}")
+
+
 def test_foxglove_client_decodes_what_predict_answered(val_bench, tmp_path):
     bench = Path(val_bench["out"])
     ufs = [uav_frame(bench, "scene_0008", 0, k) for k in range(2)]
-    ports, fox = [free_port(), free_port()], free_port()
+    ports = [free_port(), free_port()]
     urls = [f"http://127.0.0.1:{p}" for p in ports]
-    procs = [start_daemon(tmp_path, 1, ports[0], ufs[0].cameras, [urls[1]], foxglove=fox),
+    procs = [start_daemon(tmp_path, 1, ports[0], ufs[0].cameras, [urls[1]], foxglove=0),
              start_daemon(tmp_path, 2, ports[1], ufs[1].cameras, [urls[0]])]
     try:
-        info = json.loads(get(urls[0] + "/v1/info")[1])
-        assert info["foxglove"] == {"host": "127.0.0.1", "port": fox}
+        fox = foxglove_port(urls[0])  # 0 picked a free port, which /v1/info shows
+        assert fox > 0
         client = FoxgloveClient(f"ws://127.0.0.1:{fox}")
         client.wait_for_topics(TOPICS)
         client.subscribe(TOPICS)
@@ -118,22 +138,29 @@ def test_the_relay_merges_two_daemons_into_one_server(val_bench, tmp_path):
 
     bench = Path(val_bench["out"])
     ufs = [uav_frame(bench, "scene_0008", 0, k) for k in range(2)]
-    ports, fox, relay_port = [free_port(), free_port()], [free_port(), free_port()], free_port()
+    ports = [free_port(), free_port()]
     urls = [f"http://127.0.0.1:{p}" for p in ports]
-    procs = [start_daemon(tmp_path, k + 1, ports[k], ufs[k].cameras, [urls[1 - k]], foxglove=fox[k]) for k in range(2)]
-    procs.append(subprocess.Popen(CLI + ["foxglove-relay", "--port", str(relay_port), "--source",
-                                         f"ws://127.0.0.1:{fox[0]}", "--source", f"ws://127.0.0.1:{fox[1]}"],
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    topics = ["/uav1/labels", "/uav2/labels", "/uav1/tf", "/uav2/tf"]
+    # Every Foxglove server binds port 0 and says which port it got: no port is picked here and
+    # bound later, where another process may take it in between.
+    procs = [start_daemon(tmp_path, k + 1, ports[k], ufs[k].cameras, [urls[1 - k]], foxglove=0) for k in range(2)]
+    relay_log = tmp_path / "relay.log"
     try:
+        fox = [foxglove_port(u) for u in urls]
+        with relay_log.open("w") as log:
+            procs.append(subprocess.Popen(CLI + ["foxglove-relay", "--port", "0", "--source", f"ws://127.0.0.1:{fox[0]}",
+                                                 "--source", f"ws://127.0.0.1:{fox[1]}"],
+                                          stdout=log, stderr=subprocess.STDOUT, text=True))
+        relay_port = relay_port_from_log(procs[-1], relay_log)
+        topics = ["/uav1/labels", "/uav2/labels", "/uav1/tf", "/uav2/tf"]
         deadline = time.time() + 20
-        while True:  # the relay's server comes up, then it learns the sources' channels
+        while True:  # the relay learns the sources' channels
             try:
                 client = FoxgloveClient(f"ws://127.0.0.1:{relay_port}")
                 client.wait_for_topics(topics, timeout=5)
                 break
             except (OSError, TimeoutError):
-                assert time.time() < deadline and procs[-1].poll() is None, "the relay did not come up"
+                assert time.time() < deadline and procs[-1].poll() is None, \
+                    f"the relay did not advertise {topics}: {relay_log.read_text()}"
                 time.sleep(0.3)
         client.subscribe(topics)
         time.sleep(0.5)  # our subscription reaches the relay
