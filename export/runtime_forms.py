@@ -51,7 +51,7 @@ class FastVoxelImageAttention(nn.Module):
         # k_l = level_scale (the image's share of what level l covers):
         # g = 2·(k_l·uv + offset / size_l)·(size_l / size_0) − 1 = 2·k_l·uv·(size_l / size_0) + 2·offset / size_0 − 1
         size = torch.tensor([[w, h] for h, w in self.level_shapes], dtype=torch.float64)  # [L, 2]
-        k = level_scale(image_size, self.level_shapes).double()  # [L, 2]
+        k = level_scale(image_size, self.level_shapes, cfg.first_stride).double()  # [L, 2]
         ratio = (k * size / size[0]).view(1, L, 1, 1, 2).expand(H, L, A, P, 2)
         inv0 = (2.0 / size[0]).view(1, 1, 1, 1, 2).expand(H, L, A, P, 2)
         w_off = ref.sampling_offsets.weight.detach().double().view(H, L, A, P, 2, C) * inv0[..., None]

@@ -48,6 +48,7 @@ class TrainConfig:
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
+    first_stride: int | None = None  # the FPN's first stride, 4 or 8; None: the preset's (8)
     image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
     affinity: float = 0.0  # weight of the scene-class affinity terms (losses.py); 0: off
@@ -128,7 +129,7 @@ class SwarmTorchDataset(Dataset):
 
 def build_model(cfg: TrainConfig) -> MCOP:
     chosen = {"query_downsample": None if cfg.query_downsample is None else tuple(cfg.query_downsample),
-              "backbone_width": cfg.backbone_width,
+              "backbone_width": cfg.backbone_width, "first_stride": cfg.first_stride,
               "image_size": None if cfg.image_size is None else tuple(cfg.image_size)}
     overrides = {k: v for k, v in chosen.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),

@@ -93,6 +93,10 @@ def _add_train(sub) -> None:
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
+    p.add_argument("--first-stride", type=int, choices=[4, 8], metavar="4|8",
+                   help="the FPN's first stride: 8 (default; the image attention reads strides 8, 16, 32) or 4 "
+                        "(4, 8, 16: twice the pixels per car across, the ResNet's last stage not built; "
+                        "docs/MODEL.md, \"Which lever matters\")")
     p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
                    help="the model's camera image size (default: the preset's, tiny 256,128); frames of another "
                         "size are resized to cover it and centre-cropped, the intrinsics with them")
@@ -151,7 +155,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, ray_depth=args.ray_depth,
                          line_of_sight=args.line_of_sight,
-                         backbone_width=args.backbone_width,
+                         backbone_width=args.backbone_width, first_stride=args.first_stride,
                          query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
                          affinity=args.affinity,
                          image_classes=args.image_classes, depth_weight=args.depth_weight,

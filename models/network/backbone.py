@@ -10,7 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-FIRST_LEVEL_STRIDE = 8  # the FPN's first level; each further level halves the resolution
+FIRST_LEVEL_STRIDE = 8  # the FPN's first level by default (4: `MCOPConfig.first_stride`); each further level halves
+# the resolution. The image heads (depth, image classes, line of sight) read the stride-8 level either way.
 
 
 def _shortcut(in_ch: int, out_ch: int, stride: int, norm_layer: type[nn.Module]) -> nn.Module | None:
@@ -67,14 +68,19 @@ RESNET_LAYERS = {18: (BasicBlock, (2, 2, 2, 2)), 34: (BasicBlock, (3, 4, 6, 3)),
 
 class ResNet(nn.Module):
     """ResNet-{18, 34, 50, 101} with a configurable base width (64 = torchvision's); returns the
-    feature maps of stages 2–4 (strides 8, 16, 32)."""
+    feature maps of the stages from `first_stride` on: stages 2–4 (strides 8, 16, 32) at 8, stages
+    1–4 (4, 8, 16, 32) at 4."""
 
-    def __init__(self, depth: int = 18, base_width: int = 64, norm_layer: type[nn.Module] = nn.BatchNorm2d) -> None:
+    def __init__(self, depth: int = 18, base_width: int = 64, norm_layer: type[nn.Module] = nn.BatchNorm2d,
+                 first_stride: int = FIRST_LEVEL_STRIDE) -> None:
         super().__init__()
         if depth not in RESNET_LAYERS:
             raise ValueError(f"ResNet depth must be one of {sorted(RESNET_LAYERS)}, got {depth}")
         if base_width < 8 or base_width % 8:
             raise ValueError(f"ResNet base_width must be a positive multiple of 8, got {base_width}")
+        if first_stride not in (4, 8):
+            raise ValueError(f"ResNet first_stride must be 4 or 8, got {first_stride}")
+        self.first = 0 if first_stride == 4 else 1  # the first returned stage (0: layer1, stride 4)
         block, counts = RESNET_LAYERS[depth]
         self.conv1 = nn.Conv2d(3, base_width, 7, 2, 3, bias=False)
         self.bn1 = norm_layer(base_width)
@@ -89,18 +95,18 @@ class ResNet(nn.Module):
                 in_ch = width * block.expansion
             setattr(self, f"layer{i + 1}", nn.Sequential(*blocks))
             self.out_channels.append(in_ch)
-        self.out_channels = self.out_channels[1:]  # stages 2, 3, 4
+        self.out_channels = self.out_channels[self.first:]  # the returned stages
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))  # [B, w, H/4, W/4]
-        c2 = self.layer1(x)
+        c2 = self.layer1(x)  # stride 4
         c3 = self.layer2(c2)  # stride 8
         c4 = self.layer3(c3)  # stride 16
         c5 = self.layer4(c4)  # stride 32
-        return [c3, c4, c5]
+        return [c2, c3, c4, c5][self.first:]
 
     def load_local_weights(self, path: str | Path) -> list[str]:
         """Load a local checkpoint (a state dict, or a dict with 'state_dict'/'model'), e.g. torchvision's
@@ -126,13 +132,16 @@ class ResNet(nn.Module):
 
 class FPN(nn.Module):
     """Feature pyramid: lateral 1×1 convs, top-down sum, 3×3 output convs, and extra stride-2 levels
-    from the last output (stride 64 for the paper's four levels)."""
+    from the last output, `levels` outputs in all (the paper's four: strides 8 … 64). Every input
+    enters the top-down sum; only the first `levels` of them get an output conv, so that stage 4
+    (stride 32) still reaches the levels at strides 4, 8 and 16 when the queries read those three."""
 
-    def __init__(self, in_channels: Sequence[int], out_channels: int = 64, extra_levels: int = 0) -> None:
+    def __init__(self, in_channels: Sequence[int], out_channels: int = 64, levels: int = 3) -> None:
         super().__init__()
+        outputs = min(levels, len(in_channels))
         self.lateral = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in in_channels)
-        self.output = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in in_channels)
-        self.extra = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, 2, 1) for _ in range(extra_levels))
+        self.output = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(outputs))
+        self.extra = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, 2, 1) for _ in range(levels - outputs))
 
     def forward(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
         lat = [conv(f) for conv, f in zip(self.lateral, feats)]
@@ -141,4 +150,4 @@ class FPN(nn.Module):
         outs = [conv(x) for conv, x in zip(self.output, lat)]
         for conv in self.extra:
             outs.append(conv(F.relu(outs[-1])))
-        return outs  # strides 8, 16, 32 (, 64, …), each [B, out_channels, h, w]
+        return outs  # strides 8, 16, 32 (, 64, …) or 4, 8, 16 (, 32, …), each [B, out_channels, h, w]

@@ -9,6 +9,8 @@ from mcop_edge.runtime.grid import EgoGrid
 from .aar import COMPRESS_MODES
 from .dmpg import DMPGConfig
 
+FIRST_STRIDES = (4, 8)  # the FPN's first level's stride (`MCOPConfig.first_stride`)
+
 
 @dataclass(frozen=True)
 class MCOPConfig:
@@ -20,7 +22,10 @@ class MCOPConfig:
     backbone_depth: int = 18  # ResNet-18/34/50/101
     backbone_width: int = 16  # base width (64 = torchvision's)
     backbone_weights: str | None = None  # local checkpoint to initialise the ResNet from
-    fpn_extra_levels: int = 0  # FPN levels beyond stride 32 (1 gives the paper's stride 64)
+    # stride of the FPN's first level: 8 (levels at 8, 16, 32 and the extra ones) or 4 (4, 8, 16, …:
+    # twice the pixels per car, the ResNet's last stage not built); the image heads read stride 8
+    first_stride: int = 8
+    fpn_extra_levels: int = 0  # FPN levels beyond the first three (1 gives the paper's stride 64)
     embed_dims: int = 64  # channels of FPN maps and voxel queries
     num_heads: int = 4
     anchors: int = 4  # reference heights per voxel query
@@ -57,6 +62,8 @@ class MCOPConfig:
         if self.embed_dims % self.num_heads:
             raise ValueError(f"embed_dims must be divisible by num_heads, got embed_dims={self.embed_dims} "
                              f"and num_heads={self.num_heads}")
+        if self.first_stride not in FIRST_STRIDES:
+            raise ValueError(f"first_stride must be one of {FIRST_STRIDES}, got {self.first_stride}")
         if self.compress not in COMPRESS_MODES:
             raise ValueError(f"unknown compress mode {self.compress!r}; choose one of {COMPRESS_MODES}")
         if self.compress != "aar":  # only AAR has a valid mask; other modes store False, so configs compare equal
@@ -75,6 +82,11 @@ class MCOPConfig:
     @property
     def num_levels(self) -> int:
         return 3 + self.fpn_extra_levels
+
+    @property
+    def stride8_level(self) -> int:
+        """Index of the stride-8 FPN level, which the depth, image class and line-of-sight heads read."""
+        return 1 if self.first_stride == 4 else 0
 
 
 PRESETS = {

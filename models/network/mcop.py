@@ -26,14 +26,14 @@ class MCOP(nn.Module):
         super().__init__()
         self.cfg = cfg
         q = cfg.query_grid
-        self.backbone = ResNet(cfg.backbone_depth, cfg.backbone_width)
+        self.backbone = ResNet(cfg.backbone_depth, cfg.backbone_width, first_stride=cfg.first_stride)
         if cfg.backbone_weights:
             self.backbone.load_local_weights(cfg.backbone_weights)
-        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_extra_levels)
+        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.num_levels)
         self.safe = SAFE(SAFEConfig(query_grid=q, embed_dims=cfg.embed_dims, num_heads=cfg.num_heads,
-                                    num_levels=cfg.num_levels, anchors=cfg.anchors, image_points=cfg.image_points,
-                                    voxel_points=cfg.voxel_points, layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims,
-                                    ray_depth=cfg.ray_depth))
+                                    num_levels=cfg.num_levels, first_stride=cfg.first_stride, anchors=cfg.anchors,
+                                    image_points=cfg.image_points, voxel_points=cfg.voxel_points,
+                                    layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims, ray_depth=cfg.ray_depth))
         self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins, cfg.depth_attention) if cfg.depth_bins else None
         self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes) if cfg.image_classes else None
         self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,
@@ -60,18 +60,19 @@ class MCOP(nn.Module):
         x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float().contiguous()  # [B·N, 3, H, W]
         x = (x - self.mean) / self.std
         feats = self.fpn(self.backbone(x))
-        depth = None if self.depth is None else self.depth(feats[0])
+        fine = feats[self.cfg.stride8_level]  # the stride-8 map [B·N, C, H/8, W/8] of the image heads
+        depth = None if self.depth is None else self.depth(fine)
         gate = depth if self.cfg.depth_attention else None  # else the depth head only learns (a training target)
         sharpness = 1.0 if gate is None else self.depth.sharpness
         occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_max, sharpness)
         bev, occ_logits = self.aar(occ)
         out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
         if self.los is not None:
-            out["los_feat"] = self.los(feats[0], ego_to_pixel.float(), (W, H))
+            out["los_feat"] = self.los(fine, ego_to_pixel.float(), (W, H))
         if depth is not None:
             out["depth_logits"] = depth.unflatten(0, (B, N))
         if self.image_classes is not None:
-            out["image_class_logits"] = self.image_classes(feats[0]).unflatten(0, (B, N))
+            out["image_class_logits"] = self.image_classes(fine).unflatten(0, (B, N))
         return out
 
     def mask(self, bev_feat: torch.Tensor, altitude: torch.Tensor) -> dict[str, torch.Tensor]:

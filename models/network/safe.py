@@ -28,6 +28,7 @@ class SAFEConfig:
     embed_dims: int = 64  # channels of every query and feature map
     num_heads: int = 4
     num_levels: int = 3  # FPN levels the queries read
+    first_stride: int = FIRST_LEVEL_STRIDE  # of the first of them; each further one doubles it
     anchors: int = 4  # reference heights per query inside its voxel (Voxel-Image Attention)
     image_points: int = 2  # sampling points per anchor, head and level (P_s / anchors)
     voxel_points: int = 4  # sampling points per head and z-slice (P_r)
@@ -223,7 +224,7 @@ class SAFE(nn.Module):
         uv, valid, depth = project_anchors(self.anchors, ego_to_pixel, image_size)
         weight = None if depth_logits is None else anchor_depth_weight(depth_logits, uv, depth, depth_max,
                                                                        depth_sharpness)
-        scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats]).to(uv.device)
+        scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats], self.cfg.first_stride).to(uv.device)
         query = self.queries[None].expand(B, -1, -1)
         for layer in self.layers:
             query = layer(query, uv, valid, feats, scale, weight, depth)

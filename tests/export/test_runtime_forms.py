@@ -56,9 +56,10 @@ def test_bundled_model_runtime_form_equals_reference(pitch):
     assert r["labels"] > 0.9999, r
 
 
-def test_several_cameras_and_levels_runtime_form_equals_reference():
+@pytest.mark.parametrize("first_stride", [8, 4])
+def test_several_cameras_and_levels_runtime_form_equals_reference(first_stride):
     torch.manual_seed(0)
-    cfg = network_config("tiny", num_cameras=3, fpn_extra_levels=1, image_size=(192, 96))
+    cfg = network_config("tiny", num_cameras=3, fpn_extra_levels=1, image_size=(192, 96), first_stride=first_stride)
     model = MCOP(cfg).eval()
     for m in model.modules():  # non-trivial sampling offsets and weights
         if isinstance(m, torch.nn.Linear):
@@ -87,3 +88,30 @@ def test_exported_encoder_runs_when_no_query_is_seen(tmp_path):
         with torch.no_grad():
             ref = model.encode(torch.from_numpy(images)[None], torch.from_numpy(rig)[None])["occ_feat"][0]
         assert _rel(torch.from_numpy(occ), ref) < 1e-4
+
+
+def test_exported_encoder_of_a_first_stride_4_model_equals_the_reference(tmp_path):
+    """The pyramid at strides 4, 8, 16 (`first_stride` 4, with the image heads on the stride-8
+    level): the runtime form and its graph in onnxruntime compute the reference's features."""
+    import onnxruntime as ort
+
+    from mcop_edge.export.graphs import graph_io
+    from mcop_edge.export.to_onnx import _export_graph
+
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", first_stride=4, ray_depth=True, image_classes=True)).eval()
+    for m in model.modules():  # non-trivial sampling offsets and weights
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, std=0.2)
+    W, H = model.cfg.image_size
+    images = torch.randint(0, 256, (1, 1, H, W, 3), dtype=torch.uint8)
+    e2p = _rig(model, 45.0)
+    with torch.no_grad():
+        ref = model.encode(images, e2p)
+    assert ref["image_class_logits"].shape[-2:] == (H // 8, W // 8)
+    r = _compare(model, images, e2p)
+    assert r["occ"] < 1e-5 and r["bev"] < 1e-5 and r["logits"] < 1e-5, r
+    _export_graph(runtime_form(model), "encoder", graph_io(model)["encoder"], tmp_path / "encoder.onnx", 17)
+    session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
+    occ, _ = session.run(None, {"images": images[0].numpy(), "ego_to_pixel": e2p[0].numpy()})
+    assert _rel(torch.from_numpy(occ), ref["occ_feat"][0]) < 1e-4

@@ -121,13 +121,15 @@ def test_first_hit_takes_the_samples_a_march_of_the_whole_ray_takes(tiny_bench):
 
 
 @pytest.mark.parametrize("preset", ["tiny", "paper"])
-def test_feature_cells_are_the_first_fpn_level(preset):
-    cfg = network_config(preset)
+@pytest.mark.parametrize("first_stride", [8, 4])
+def test_feature_cells_are_the_stride_8_fpn_level(preset, first_stride):
+    cfg = network_config(preset, first_stride=first_stride)
     W, H = cfg.image_size
-    backbone = ResNet(18, 8)  # the strides, not the widths, set the shapes
+    backbone = ResNet(18, 8, first_stride=first_stride)  # the strides, not the widths, set the shapes
     with torch.no_grad():
-        feats = FPN(backbone.out_channels, 8, cfg.fpn_extra_levels)(backbone(torch.zeros(1, 3, H, W)))
-    assert feature_cells((W, H), FIRST_LEVEL_STRIDE) == tuple(feats[0].shape[-2:])
+        feats = FPN(backbone.out_channels, 8, cfg.num_levels)(backbone(torch.zeros(1, 3, H, W)))
+    assert len(feats) == cfg.num_levels
+    assert feature_cells((W, H), FIRST_LEVEL_STRIDE) == tuple(feats[cfg.stride8_level].shape[-2:])
 
 
 def test_first_hits_on_a_generated_scene_are_voxels_the_camera_observes(tiny_bench):

@@ -140,11 +140,11 @@ def coordinate_maps(level_shapes, stride=8):
     return maps
 
 
-def registration_probe(levels: int) -> VoxelImageAttention:
+def registration_probe(levels: int, first_stride: int = 8) -> VoxelImageAttention:
     """Voxel-Image Attention that returns the mean over levels of the sampled (x, y) pixel maps:
     identity projections, no offsets, uniform weights."""
     via = VoxelImageAttention(SAFEConfig(query_grid=GRID, embed_dims=2, num_heads=1, num_levels=levels,
-                                         anchors=1, image_points=1))
+                                         first_stride=first_stride, anchors=1, image_points=1))
     with torch.no_grad():
         for lin in (via.value_proj, via.output_proj):
             lin.weight.copy_(torch.eye(2))
@@ -154,28 +154,30 @@ def registration_probe(levels: int) -> VoxelImageAttention:
 
 
 @pytest.mark.parametrize("preset", ["tiny", "paper"])
-def test_every_level_is_registered_with_the_image(preset):
+@pytest.mark.parametrize("first_stride", [8, 4])
+def test_every_level_is_registered_with_the_image(preset, first_stride):
     """A pixel's position read back from every FPN level's own map of pixel centres is that pixel:
-    holds when the image sides are not multiples of the strides (the paper's 1600 × 900)."""
+    holds when the image sides are not multiples of the strides (the paper's 1600 × 900), with the
+    pyramid starting at stride 8 or 4."""
     from mcop_edge.export.runtime_forms import FastVoxelImageAttention
 
     cfg = PRESETS[preset]
     W, H = cfg.image_size
-    L = cfg.num_levels
-    shapes = [(-(-H // (8 * 2**i)), -(-W // (8 * 2**i))) for i in range(L)]  # ceil, as the strided convs give
+    L, s0 = cfg.num_levels, first_stride
+    shapes = [(-(-H // (s0 * 2**i)), -(-W // (s0 * 2**i))) for i in range(L)]  # ceil, as the strided convs give
     # pixels between the first and last cell centres of every level, where bilinear sampling is exact
     pixels = torch.tensor([[W * 0.3, H * 0.2], [W * 0.5, H * 0.55], [W * 0.7, H * 0.85]])
     uv = ((pixels + 0.5) / torch.tensor([W, H], dtype=torch.float32)).view(1, 1, 3, 1, 2)
     valid = torch.ones(1, 1, 3, 1, dtype=torch.bool)
     query = torch.zeros(1, 3, 2)
-    feats = coordinate_maps(shapes)
-    scale = level_scale((W, H), shapes)
-    via = registration_probe(L)
+    feats = coordinate_maps(shapes, s0)
+    scale = level_scale((W, H), shapes, s0)
+    via = registration_probe(L, s0)
     got = via(query, uv, valid, feats, scale)[0]
     assert torch.allclose(got, pixels, atol=1e-2), (got, pixels)
     fast = FastVoxelImageAttention(via, shapes, (W, H))
     assert torch.allclose(fast(query, uv, valid, feats, scale)[0], pixels, atol=1e-2)
-    if preset == "paper":  # without the per-level scale the bottom row drifts by most of a stride-64 cell
+    if preset == "paper" and s0 == 8:  # without the per-level scale the bottom row drifts by most of a stride-64 cell
         drift = (via(query, uv, valid, feats, torch.ones(L, 2))[0] - pixels).abs().max()
         assert drift > 5.0
 

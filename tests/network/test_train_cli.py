@@ -297,3 +297,16 @@ def test_torchrun_two_processes_train_with_distributed_data_parallel(tiny_bench,
     assert r.returncode == 0, r.stderr[-2000:]
     summary = json.loads((out / "train.json").read_text())
     assert summary["world_size"] == 2 and summary["steps"] == 1
+
+
+def test_train_with_first_stride_4_keeps_it_and_the_image_heads_on_stride_8(tiny_bench, tmp_path):
+    out = tmp_path / "fine"
+    r = train_steps(tiny_bench, out, 2, "--first-stride", "4", "--image-classes", "on")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.first_stride == 4 and state["train"]["first_stride"] == 4
+    assert len(model.fpn.lateral) == 4 and len(model.fpn.output) == 3  # stride 32 enters the top-down sum only
+    r = train_steps(tiny_bench, out, 3, "--image-classes", "on", "--resume")  # without it, another model
+    assert r.returncode == 2 and "first_stride: 4 in the run, 8 now" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--first-stride", "16")
+    assert r.returncode == 2 and "--first-stride" in r.stderr
