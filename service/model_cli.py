@@ -95,7 +95,7 @@ def _add_train(sub) -> None:
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
     p.add_argument("--first-stride", type=int, choices=[4, 8], metavar="4|8",
                    help="the FPN's first stride: 8 (default; the image attention reads strides 8, 16, 32) or 4 "
-                        "(4, 8, 16: twice the pixels per car across, the ResNet's last stage not built; "
+                        "(4, 8, 16: twice the pixels per car across; stride 32 only enters the FPN's top-down sum; "
                         "docs/MODEL.md, \"Which lever matters\")")
     p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
                    help="the model's camera image size (default: the preset's, tiny 256,128); frames of another "

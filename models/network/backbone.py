@@ -12,6 +12,7 @@ from torch import nn
 
 FIRST_LEVEL_STRIDE = 8  # the FPN's first level by default (4: `MCOPConfig.first_stride`); each further level halves
 # the resolution. The image heads (depth, image classes, line of sight) read the stride-8 level either way.
+FIRST_STRIDES = (4, 8)  # the first levels an FPN here can start at (`MCOPConfig.first_stride`)
 
 
 def _shortcut(in_ch: int, out_ch: int, stride: int, norm_layer: type[nn.Module]) -> nn.Module | None:
@@ -78,7 +79,7 @@ class ResNet(nn.Module):
             raise ValueError(f"ResNet depth must be one of {sorted(RESNET_LAYERS)}, got {depth}")
         if base_width < 8 or base_width % 8:
             raise ValueError(f"ResNet base_width must be a positive multiple of 8, got {base_width}")
-        if first_stride not in (4, 8):
+        if first_stride not in FIRST_STRIDES:
             raise ValueError(f"ResNet first_stride must be 4 or 8, got {first_stride}")
         self.first = 0 if first_stride == 4 else 1  # the first returned stage (0: layer1, stride 4)
         block, counts = RESNET_LAYERS[depth]

@@ -7,9 +7,8 @@ from dataclasses import dataclass, field, replace
 from mcop_edge.runtime.grid import EgoGrid
 
 from .aar import COMPRESS_MODES
+from .backbone import FIRST_STRIDES
 from .dmpg import DMPGConfig
-
-FIRST_STRIDES = (4, 8)  # the FPN's first level's stride (`MCOPConfig.first_stride`)
 
 
 @dataclass(frozen=True)
@@ -23,7 +22,7 @@ class MCOPConfig:
     backbone_width: int = 16  # base width (64 = torchvision's)
     backbone_weights: str | None = None  # local checkpoint to initialise the ResNet from
     # stride of the FPN's first level: 8 (levels at 8, 16, 32 and the extra ones) or 4 (4, 8, 16, …:
-    # twice the pixels per car, the ResNet's last stage not built); the image heads read stride 8
+    # twice the pixels per car; stage 4 only enters the top-down sum); the image heads read stride 8
     first_stride: int = 8
     fpn_extra_levels: int = 0  # FPN levels beyond the first three (1 gives the paper's stride 64)
     embed_dims: int = 64  # channels of FPN maps and voxel queries
