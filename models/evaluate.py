@@ -15,8 +15,10 @@ from mcop_edge.runtime.miou import OccupancyMetrics
 
 from .checkpoint import load_model
 from .coverage import PillarCoverage, pillar_classes
+from .data.image_targets import feature_cells, first_hit
 from .data.source import ModelInput, open_dataset
 from .error_structure import ErrorStructure, camera_centres
+from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.mcop import MCOP, labels_xyz
 
 
@@ -31,6 +33,7 @@ class EvalConfig:
     select: str | None = None  # "dmpg" or "full" (every cell of the peers' grids); default: the checkpoint's
     max_frames: int | None = None
     errors: bool = False  # where the errors lie, alone and with peers (error_structure.py)
+    depth_oracle: bool = False  # the labels' first-hit depth gates the attention, for a model trained so (train.py)
 
 
 ERROR_MASKS = ("in_mask_camera", "in_mask_swarm")
@@ -57,6 +60,9 @@ class Setting:
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     model, _ = load_model(cfg.checkpoint)
+    if cfg.depth_oracle and not (model.cfg.depth_bins and model.cfg.depth_attention):
+        raise ValueError(f"--depth-oracle gates the depth-aware attention: {cfg.checkpoint} has none "
+                         "(trained without --depth-bins, or with --depth-attention off)")
     ds = open_dataset(cfg.data, split=cfg.split, fit=ModelInput.of(model.cfg))
     keys = ds.keys[: cfg.max_frames] if cfg.max_frames else ds.keys
     if not keys:
@@ -66,11 +72,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
                 Setting("together", uavs=cfg.uavs, every_ego=cfg.every_ego, threshold=cfg.threshold,
                         mode=cfg.select, errors=("in_mask_swarm",) if cfg.errors else ())]
     start = time.perf_counter()
-    res = evaluate_settings(model, ds, keys, settings, progress)
+    res = evaluate_settings(model, ds, keys, settings, progress, cfg.depth_oracle)
     alone, together = res["alone"], res["together"]
     return {
         "checkpoint": cfg.checkpoint, "split": cfg.split, "frames": len(keys), "uavs": cfg.uavs,
-        "every_ego": cfg.every_ego,
+        "every_ego": cfg.every_ego, "depth_oracle": cfg.depth_oracle,
         "dmpg_threshold": together["dmpg_threshold"], "dmpg_mode": together["dmpg_mode"],
         "compress": model.cfg.compress, "single_in_mask_camera": alone["in_mask_camera"],
         "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],
@@ -82,10 +88,12 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     }
 
 
-def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], progress: bool = True) -> dict[str, dict]:
+def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], progress: bool = True,
+                      depth_oracle: bool = False) -> dict[str, dict]:
     """Every setting on the same frames of `ds` (fitted to the model), each frame's UAVs encoded once:
     per setting, the occupancy metrics inside mask_camera and mask_swarm, the pillar coverage and
-    the bytes of every transmission (and, where the setting asks, where the errors lie)."""
+    the bytes of every transmission (and, where the setting asks, where the errors lie). With
+    `depth_oracle`, the labels' first-hit depth gates the attention (`encode_frame`)."""
     from tqdm import tqdm
 
     from .network.wire import WireConfig
@@ -99,7 +107,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     with torch.no_grad():
         for scene, frame in tqdm(keys, desc="eval", unit="frame", disable=not progress):
             f = ds.load(scene, frame)
-            enc, world, altitude = encode_frame(model, f)
+            enc, world, altitude = encode_frame(model, f, depth_oracle)
             for s in settings:
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
                 cam, swarm, coverage, sizes = metrics[s.name]
@@ -154,10 +162,19 @@ def swarms_of(s: Setting, num_uavs: int) -> list[tuple[list[int], list[int]]]:
     return [([(u + i) % num_uavs for i in range(K)], [0]) for u in range(num_uavs)]
 
 
-def encode_frame(model: MCOP, f) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+def encode_frame(model: MCOP, f, depth_oracle: bool = False) -> tuple[dict[str, torch.Tensor], torch.Tensor,
+                                                                       torch.Tensor]:
     """One swarm frame's UAVs encoded once, as `MCOP.exchange` takes them: the encoder outputs
-    [1, K, ...], world_from_ego [1, K, 4, 4] and altitude [1, K]."""
-    enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float())
+    [1, K, ...], world_from_ego [1, K, 4, 4] and altitude [1, K]. With `depth_oracle`, each camera's
+    first-hit depth on the stride-8 cells, from the frame's labels, gates the attention."""
+    known = None
+    if depth_oracle:
+        H, W = f.images.shape[2:4]
+        cells = feature_cells((W, H), FIRST_LEVEL_STRIDE)
+        known = torch.from_numpy(np.asarray(
+            [[first_hit(f.semantics[k], f.grid, f.ego_to_pixel[k, c], cells, FIRST_LEVEL_STRIDE, model.cfg.depth_max)[0]
+              for c in range(f.num_cameras)] for k in range(f.num_uavs)], np.float32))  # [K, N, h0, w0]
+    enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float(), known)
     return ({k: v[None] for k, v in enc.items()}, torch.from_numpy(f.world_from_ego).float()[None],
             torch.from_numpy(f.altitude.astype(np.float32))[None])
 

@@ -43,6 +43,7 @@ class TrainConfig:
     select: str = "dmpg"  # what peers send in training: "dmpg" (request ∩ support) or "full" (every cell)
     depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
     depth_attention: bool = True  # with depth_bins; False: the depth head is a training target only
+    depth_oracle: bool = False  # with depth_bins: the labels' first-hit depth gates the attention (a diagnostic)
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
@@ -143,7 +144,7 @@ def build_model(cfg: TrainConfig) -> MCOP:
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
 RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "affinity",
                 "depth_weight", "image_class_weight", "amp", "wire", "wire_int8_share", "wire_trim_share",
-                "wire_drop_share")
+                "wire_drop_share", "depth_oracle")
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
@@ -167,13 +168,17 @@ def wire_config(cfg: TrainConfig) -> WireConfig | None:
 
 
 def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossConfig,
-               wire: WireConfig | None = None, amp: bool = False) -> dict[str, torch.Tensor]:
+               wire: WireConfig | None = None, amp: bool = False,
+               depth_oracle: bool = False) -> dict[str, torch.Tensor]:
     """Loss of one batch; `net` is the MCOP model or its DistributedDataParallel wrapper. With `amp`
     the forward runs under bfloat16 autocast (the anchors' projection stays float32: safe.py) and
-    the losses in float32."""
+    the losses in float32. With `depth_oracle` the batch's first-hit depth gates the attention
+    (`MCOP.encode`'s known_depth)."""
     device = batch["images"].device.type
+    known = batch["depth"] if depth_oracle else None
     with torch.autocast(device, dtype=torch.bfloat16, enabled=amp):
-        out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab, wire)
+        out = net(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"], collab, wire,
+                  known)
     out = {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
     supervision = batch["mask_swarm"] if collab else batch["mask_camera"]
     downsample = getattr(net, "module", net).cfg.query_downsample
@@ -192,6 +197,9 @@ def cpu_has_bf16() -> bool:
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    if cfg.depth_oracle and not (cfg.depth_bins and cfg.depth_attention):
+        raise ValueError("depth_oracle gates the depth-aware attention with the labels' depth: it needs "
+                         "depth_bins > 0 and depth_attention")
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -265,7 +273,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                 if step >= total:
                     break
                 batch = {k: v.to(device) for k, v in batch.items()}
-                losses = train_step(net, batch, cfg.collab, loss_cfg, wire, cfg.amp)
+                losses = train_step(net, batch, cfg.collab, loss_cfg, wire, cfg.amp, cfg.depth_oracle)
                 opt.zero_grad(set_to_none=True)
                 losses["loss"].backward()
                 torch.nn.utils.clip_grad_norm_(model.parameters(), 35.0)

@@ -84,6 +84,10 @@ def _add_train(sub) -> None:
     p.add_argument("--depth-attention", type=_on_off, default=True, metavar="on|off",
                    help="with --depth-bins: on (default), the image attention weighs its samples by the depth head; "
                         "off, the depth head is only a training target of the backbone (not exported)")
+    p.add_argument("--depth-oracle", type=_on_off, default=False, metavar="on|off",
+                   help="with --depth-bins: on, the labels' first-hit depth gates the image attention in place of "
+                        "the depth head, the ceiling of depth-aware attention (a diagnostic with ground truth in; "
+                        "evaluate it with eval --depth-oracle; docs/MODEL.md, \"Depth\"); off (default)")
     p.add_argument("--ray-depth", type=_on_off, default=False, metavar="on|off",
                    help="on: the image attention mixes what each camera's anchors sample with their depth along "
                         "its rays (docs/MODEL.md, \"Depth\"); off (default)")
@@ -151,9 +155,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if not args.depth_attention and not args.depth_bins:
         raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
+    if args.depth_oracle and not (args.depth_bins and args.depth_attention):
+        raise CliError("--depth-oracle gates the depth-aware attention: pass --depth-bins N (and not "
+                       "--depth-attention off) with it")
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
-                         depth_attention=args.depth_attention, ray_depth=args.ray_depth,
+                         depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,
+                         ray_depth=args.ray_depth,
                          line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
                          query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
@@ -197,6 +205,9 @@ def _add_eval(sub) -> None:
                         "mask_swarm: per class, the false positives' distance to the nearest true voxel, the share "
                         "on a camera ray in front of one, and "
                         "precision and recall per height level (docs/MODEL.md, \"Where the errors lie\")")
+    p.add_argument("--depth-oracle", action="store_true",
+                   help="with --checkpoint, for a model trained with --depth-oracle on: the labels' first-hit depth "
+                        "gates its image attention, as in its training")
     p.add_argument("--providers", nargs="+", metavar="EP", help="with --models: cpu (default) or openvino")
     p.add_argument("--openvino-precision", choices=OPENVINO_PRECISIONS,
                    help="with --providers openvino: the CPU device's inference precision (default f32)")
@@ -219,8 +230,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             if getattr(args, k) is not None]
     if args.checkpoint and link:
         raise CliError(f"{', '.join(link)} apply to --models only")
-    if args.models and args.errors:
-        raise CliError("--errors applies to --checkpoint only")
+    if args.models and (args.errors or args.depth_oracle):
+        raise CliError(f"{'--errors' if args.errors else '--depth-oracle'} applies to --checkpoint only")
     if args.json:
         check_writable_file(args.json)
     if args.models:
@@ -233,7 +244,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         try:
             r = ev.evaluate(ev.EvalConfig(data=args.data, checkpoint=args.checkpoint, split=args.split,
                                           uavs=args.uavs, every_ego=args.every_ego, threshold=args.threshold,
-                                          select=args.select, max_frames=args.max_frames, errors=args.errors),
+                                          select=args.select, max_frames=args.max_frames, errors=args.errors,
+                                          depth_oracle=args.depth_oracle),
                             progress=not args.quiet)
         except (CheckpointError, DatasetError, ValueError) as e:
             raise CliError(str(e)) from None

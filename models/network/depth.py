@@ -77,6 +77,19 @@ def anchor_depth_weight(depth_logits: torch.Tensor, anchors_uv: torch.Tensor, an
     return torch.exp(sharpness * torch.log(ratio)).view(B, N, Q, A)
 
 
+def known_depth_logits(depth: torch.Tensor, bins: int, depth_max: float, spill: float = 0.02) -> torch.Tensor:
+    """Depth logits [B·N, bins + 1, h, w] that know the depth: each pixel's first-hit camera z [B·N, h, w]
+    in m (inf: nothing inside the grid) put into its bin (the last class past `depth_max` or at inf),
+    log(1 − spill) there and log(spill / bins) in every other class. In place of the depth head for
+    `anchor_depth_weight`, they give the gate of a perfect depth head: the ceiling of depth-aware
+    attention, measured with `train --depth-oracle on` (ground truth in, so a diagnostic, not a model
+    to deploy)."""
+    b = (depth / (depth_max / bins)).floor().clamp(min=0, max=bins)  # [B·N, h, w]; inf and ≥ depth_max → bins
+    b = torch.where(torch.isfinite(depth), b, torch.full_like(b, bins)).long()
+    onehot = F.one_hot(b, bins + 1).permute(0, 3, 1, 2).to(depth.dtype)  # [B·N, bins + 1, h, w]
+    return torch.log(onehot * (1.0 - spill) + (1.0 - onehot) * (spill / bins))
+
+
 RAY_DEPTH_SCALE = 100.0  # m: `RayDepthMix` reads the anchors' camera z as d / 100
 
 

@@ -13,7 +13,7 @@ from .aar import AAR
 from .backbone import FPN, ResNet
 from .cafi import CAFI, OccupancyHead, aggregate
 from .config import MCOPConfig
-from .depth import DepthHead
+from .depth import DepthHead, known_depth_logits
 from .dmpg import DMPG
 from .image_aux import ImageClassHead
 from .line_of_sight import LineOfSight
@@ -49,12 +49,16 @@ class MCOP(nn.Module):
         self.register_buffer("std", torch.tensor(cfg.image_std).view(1, 3, 1, 1) * 255.0, persistent=False)
 
     # ---- the three stages (the export cuts exactly here) ------------------------------------------
-    def encode(self, images: torch.Tensor, ego_to_pixel: torch.Tensor) -> dict[str, torch.Tensor]:
+    def encode(self, images: torch.Tensor, ego_to_pixel: torch.Tensor,
+               known_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
         bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X'], with `line_of_sight` los_feat
         [B, C_dec, Z, Y, X] (the output grid's own samples of the image, for `fuse`), and with their
         heads depth_logits [B, N, bins + 1, h0, w0] and image_class_logits [B, N, classes, h0, w0] on
-        the stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat)."""
+        the stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat).
+        known_depth [B, N, h0, w0]: each stride-8 cell's first-hit camera z (m, inf: none) from the
+        labels, which then gates the attention in place of the depth head (`depth.known_depth_logits`,
+        `train --depth-oracle`: a diagnostic with ground truth in; needs the depth gate)."""
         B, N, H, W, _ = images.shape
         # contiguous: a channels-last-strided input makes torch 2.13's CPU conv backward segfault
         x = images.reshape(B * N, H, W, 3).permute(0, 3, 1, 2).float().contiguous()  # [B·N, 3, H, W]
@@ -63,6 +67,12 @@ class MCOP(nn.Module):
         fine = feats[self.cfg.stride8_level]  # the stride-8 map [B·N, C, H/8, W/8] of the image heads
         depth = None if self.depth is None else self.depth(fine)
         gate = depth if self.cfg.depth_attention else None  # else the depth head only learns (a training target)
+        if known_depth is not None:
+            if gate is None:
+                raise ValueError("known_depth gates the depth-aware attention: the model needs depth_bins > 0 "
+                                 "and depth_attention")
+            gate = known_depth_logits(known_depth.flatten(0, 1).to(depth.dtype), self.cfg.depth_bins,
+                                      self.cfg.depth_max)  # [B·N, bins + 1, h0, w0]
         sharpness = 1.0 if gate is None else self.depth.sharpness
         occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_max, sharpness)
         bev, occ_logits = self.aar(occ)
@@ -92,15 +102,16 @@ class MCOP(nn.Module):
     # ---- training: the whole swarm ----------------------------------------------------------------
     def forward(self, images: torch.Tensor, ego_to_pixel: torch.Tensor, world_from_ego: torch.Tensor,
                 altitude: torch.Tensor, collaborate: bool = True,
-                wire: WireConfig | None = None) -> dict[str, torch.Tensor]:
+                wire: WireConfig | None = None, known_depth: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """images [B, K, N, H, W, 3], ego_to_pixel [B, K, N, 4, 4], world_from_ego [B, K, 4, 4],
-        altitude [B, K]. Every UAV is an ego whose peers are the other K-1 (none without
-        `collaborate`); with `wire` each transmission goes through the wire's rounding, trimming
-        and losses (wire.py): training passes one, and the export's parity passes `FP16_WIRE`, which
-        rounds as the daemons' default does. Returns logits [B, K, classes, Z, Y, X] and the
-        auxiliary outputs."""
+        altitude [B, K], known_depth [B, K, N, h0, w0] or None (`encode`). Every UAV is an ego whose
+        peers are the other K-1 (none without `collaborate`); with `wire` each transmission goes
+        through the wire's rounding, trimming and losses (wire.py): training passes one, and the
+        export's parity passes `FP16_WIRE`, which rounds as the daemons' default does. Returns logits
+        [B, K, classes, Z, Y, X] and the auxiliary outputs."""
         B, K = images.shape[:2]
-        enc = self.encode(images.flatten(0, 1), ego_to_pixel.flatten(0, 1))
+        enc = self.encode(images.flatten(0, 1), ego_to_pixel.flatten(0, 1),
+                          None if known_depth is None else known_depth.flatten(0, 1))
         return self.exchange({k: v.unflatten(0, (B, K)) for k, v in enc.items()}, world_from_ego, altitude,
                              collaborate, wire)
 

@@ -13,7 +13,13 @@ from mcop_edge.models.data.image_targets import cell_centres, feature_cells, fir
 from mcop_edge.models.data.reader import SynthDataset
 from mcop_edge.models.network.backbone import FIRST_LEVEL_STRIDE, FPN, ResNet
 from mcop_edge.models.network.config import network_config
-from mcop_edge.models.network.depth import anchor_depth_weight, bin_interpolation, depth_bin_target, depth_loss
+from mcop_edge.models.network.depth import (
+    anchor_depth_weight,
+    bin_interpolation,
+    depth_bin_target,
+    depth_loss,
+    known_depth_logits,
+)
 from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.classes import FREE
@@ -52,6 +58,62 @@ def test_anchor_weight_is_one_on_the_seen_depth_and_zero_elsewhere():
     assert anchor_depth_weight(sharp, uv, depth, depth_max, 0.0).flatten().tolist() == pytest.approx([1.0] * 3)
     half = anchor_depth_weight(sharp, uv, depth, depth_max, 0.5)[0, 0, :, 0]
     assert half.tolist() == pytest.approx([1.0, 1e-3, 0.5 ** 0.5], abs=1e-6)  # 1e-6 floor ^ 0.5
+
+
+def test_known_depth_logits_by_hand_and_the_gate_they_give():
+    bins, depth_max, spill = 4, 40.0, 0.02
+    d = torch.tensor([[[0.0, 9.99, 10.0], [39.9, 40.0, math.inf]]])  # [1, 2, 3] m
+    logits = known_depth_logits(d, bins, depth_max, spill)
+    assert logits.shape == (1, 5, 2, 3)
+    assert logits.argmax(1).tolist() == [[[0, 0, 1], [3, 4, 4]]]  # past depth_max and inf: "nothing in the grid"
+    p = logits.exp()  # already normalised: 1 - spill in the bin, spill / bins in each other class
+    assert p.sum(1).flatten().tolist() == pytest.approx([1.0] * 6)
+    assert float(p[0, 1, 0, 2]) == pytest.approx(0.98) and float(p[0, 0, 0, 2]) == pytest.approx(0.005)
+    # as the gate: an anchor on the known surface gets all of its features, one in front of it (spill / bins)
+    # / (1 - spill) of them at λ = 1
+    known = known_depth_logits(torch.full((1, 2, 2), 25.0), bins, depth_max, spill)  # every pixel: bin 20–30 m
+    uv = torch.tensor([0.3, 0.6]).expand(1, 1, 2, 1, 2).clone()
+    w = anchor_depth_weight(known, uv, torch.tensor([25.0, 5.0]).view(1, 1, 2, 1), depth_max)[0, 0, :, 0]
+    assert w.tolist() == pytest.approx([1.0, 0.005 / 0.98], rel=1e-5)
+
+
+def test_known_depth_replaces_the_depth_head_in_the_gate():
+    """`MCOP.encode(known_depth=…)`: the features follow the known depth, not the head; a model without the
+    gate refuses it."""
+    model = _depth_model()
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    near, far = torch.full((1, 1, 16, 32), 30.0), torch.full((1, 1, 16, 32), 90.0)
+    with torch.no_grad():
+        own, a = model.encode(images, _rig(1)), model.encode(images, _rig(1), near)
+        b = model.encode(images, _rig(1), far)
+        torch.nn.init.normal_(model.depth.net[3].weight, std=5.0)  # another depth head: the known gate is unmoved
+        c = model.encode(images, _rig(1), near)
+    assert float((a["occ_feat"] - b["occ_feat"]).abs().max()) > 1e-2
+    assert float((a["occ_feat"] - own["occ_feat"]).abs().max()) > 1e-2
+    assert torch.allclose(a["occ_feat"], c["occ_feat"], atol=1e-6)
+    plain = MCOP(network_config("tiny", depth_bins=16, depth_attention=False))
+    with pytest.raises(ValueError, match="needs depth_bins > 0 and depth_attention"):
+        plain.encode(images, _rig(1), near)
+
+
+def test_eval_gates_with_the_first_hits_of_the_frames_labels(tiny_bench):
+    """`evaluate.encode_frame(depth_oracle=True)` gives the encoder each camera's first hits from the labels,
+    the same targets the training loader makes."""
+    from mcop_edge.models.evaluate import encode_frame
+
+    model = _depth_model()
+    f = SynthDataset(tiny_bench["out"], split="train")[0]
+    cells = feature_cells((256, 128), FIRST_LEVEL_STRIDE)
+    known = torch.from_numpy(np.asarray([[first_hit(f.semantics[k], f.grid, f.ego_to_pixel[k, c], cells,
+                                                    FIRST_LEVEL_STRIDE, model.cfg.depth_max)[0]
+                                          for c in range(f.num_cameras)] for k in range(f.num_uavs)], np.float32))
+    assert torch.isfinite(known).any() and not torch.isfinite(known).all()
+    with torch.no_grad():
+        enc, _, _ = encode_frame(model, f, depth_oracle=True)
+        own, _, _ = encode_frame(model, f)
+        ref = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float(), known)
+    assert torch.allclose(enc["occ_feat"][0], ref["occ_feat"], atol=1e-6)
+    assert float((enc["occ_feat"] - own["occ_feat"]).abs().max()) > 1e-2
 
 
 def test_the_depth_head_starts_with_a_gentle_gate():

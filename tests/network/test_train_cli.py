@@ -158,6 +158,35 @@ def test_train_with_the_depth_head_as_a_target_only(tiny_bench, tmp_path):
     assert r.returncode == 2 and "pass --depth-bins N with it" in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_train_and_eval_with_the_depth_oracle(tiny_bench, tmp_path):
+    """--depth-oracle on: the labels' first-hit depth gates the attention in training and in eval; both refuse
+    it without the depth gate, and resume refuses a change."""
+    out = tmp_path / "oracle"
+    r = train_steps(tiny_bench, out, 1, "--depth-bins", "8", "--depth-oracle", "on")
+    assert r.returncode == 0, r.stderr
+    _, state = load_model(out / "model.pt")
+    assert state["train"]["depth_oracle"] is True
+    for flags in ((), ("--depth-oracle",)):  # what the oracle changes in eval: test_depth.py
+        js = tmp_path / f"eval{len(flags)}.json"
+        r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
+                "--max-frames", "1", "--quiet", "--json", str(js), *flags)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(js.read_text())["depth_oracle"] is bool(flags)
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--resume")
+    assert r.returncode == 2 and "depth_oracle: True in the run, False now" in r.stderr
+    for flags in (("--depth-oracle", "on"), ("--depth-bins", "8", "--depth-attention", "off", "--depth-oracle", "on")):
+        r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), *flags)
+        assert r.returncode == 2 and "--depth-oracle gates the depth-aware attention" in r.stderr
+    assert not (tmp_path / "x").exists()
+    plain = tmp_path / "plain"
+    assert train_steps(tiny_bench, plain, 1).returncode == 0
+    r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(plain / "model.pt"), "--split", "train",
+            "--max-frames", "1", "--depth-oracle", "--quiet")
+    assert r.returncode == 2 and "has none" in r.stderr
+    r = run("eval", "--data", tiny_bench["out"], "--models", str(tmp_path), "--depth-oracle")
+    assert r.returncode == 2 and "--depth-oracle applies to --checkpoint only" in r.stderr
+
+
 def test_train_with_full_selection_keeps_the_mode_in_the_checkpoint(tiny_bench, tmp_path):
     out = tmp_path / "full"
     r = train_steps(tiny_bench, out, 1, "--select", "full")
