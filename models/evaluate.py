@@ -15,7 +15,7 @@ from mcop_edge.runtime.miou import OccupancyMetrics
 
 from .checkpoint import load_model
 from .coverage import PillarCoverage, pillar_classes
-from .data.image_targets import feature_cells, first_hit
+from .data.image_targets import camera_first_hits
 from .data.source import ModelInput, open_dataset
 from .error_structure import ErrorStructure, camera_centres
 from .network.backbone import FIRST_LEVEL_STRIDE
@@ -170,10 +170,8 @@ def encode_frame(model: MCOP, f, depth_oracle: bool = False) -> tuple[dict[str, 
     known = None
     if depth_oracle:
         H, W = f.images.shape[2:4]
-        cells = feature_cells((W, H), FIRST_LEVEL_STRIDE)
-        known = torch.from_numpy(np.asarray(
-            [[first_hit(f.semantics[k], f.grid, f.ego_to_pixel[k, c], cells, FIRST_LEVEL_STRIDE, model.cfg.depth_max)[0]
-              for c in range(f.num_cameras)] for k in range(f.num_uavs)], np.float32))  # [K, N, h0, w0]
+        known = torch.from_numpy(camera_first_hits(f.semantics, f.grid, f.ego_to_pixel, (W, H), FIRST_LEVEL_STRIDE,
+                                                   model.cfg.depth_max)[0])  # [K, N, h0, w0]
     enc = model.encode(torch.from_numpy(f.images), torch.from_numpy(f.ego_to_pixel).float(), known)
     return ({k: v[None] for k, v in enc.items()}, torch.from_numpy(f.world_from_ego).float()[None],
             torch.from_numpy(f.altitude.astype(np.float32))[None])

@@ -21,7 +21,7 @@ from mcop_edge.runtime import geometry as G
 
 from .checkpoint import config_from_dict, read_checkpoint, save_checkpoint
 from .data.augment import AugmentConfig, augment_camera
-from .data.image_targets import feature_cells, first_hit
+from .data.image_targets import camera_first_hits
 from .data.source import ModelInput, open_dataset, spread
 from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.config import network_config
@@ -120,11 +120,9 @@ class SwarmTorchDataset(Dataset):
                 "mask_swarm": torch.from_numpy(f.mask_swarm)}
         if self.depth_max is not None:
             H, W = images.shape[2:4]
-            cells = feature_cells((W, H), FIRST_LEVEL_STRIDE)
-            hits = [[first_hit(f.semantics[k], f.grid, e2p[k, c], cells, FIRST_LEVEL_STRIDE, self.depth_max)
-                     for c in range(f.num_cameras)] for k in range(f.num_uavs)]
-            item["depth"] = torch.from_numpy(np.asarray([[d for d, _ in row] for row in hits], np.float32))  # inf: none
-            item["image_class"] = torch.from_numpy(np.asarray([[c for _, c in row] for row in hits], np.uint8))
+            depth, cls = camera_first_hits(f.semantics, f.grid, e2p, (W, H), FIRST_LEVEL_STRIDE, self.depth_max)
+            item["depth"] = torch.from_numpy(depth)  # [K, N, h, w], inf: none
+            item["image_class"] = torch.from_numpy(cls)
         return item
 
 

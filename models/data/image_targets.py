@@ -94,3 +94,15 @@ def feature_cells(image_size: tuple[int, int], stride: int) -> tuple[int, int]:
     for _ in range(int(np.log2(stride))):
         h, w = -(-h // 2), -(-w // 2)
     return h, w
+
+
+def camera_first_hits(semantics: np.ndarray, grid: EgoGrid, ego_to_pixel: np.ndarray, image_size: tuple[int, int],
+                      stride: int, depth_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """`first_hit` for every camera of a swarm frame, on the stride-`stride` cells of its (W, H) images:
+    semantics uint8 [K, X, Y, Z], ego_to_pixel [K, N, 4, 4] → depth float32 [K, N, h, w] (inf: none)
+    and class uint8 [K, N, h, w]."""
+    cells = feature_cells(image_size, stride)
+    hits = [[first_hit(semantics[k], grid, ego_to_pixel[k, c], cells, stride, depth_max)
+             for c in range(ego_to_pixel.shape[1])] for k in range(len(semantics))]
+    return (np.asarray([[d for d, _ in row] for row in hits], np.float32),
+            np.asarray([[c for _, c in row] for row in hits], np.uint8))
