@@ -60,7 +60,7 @@ class Setting:
 
 def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     model, _ = load_model(cfg.checkpoint)
-    if cfg.depth_oracle and not (model.cfg.depth_bins and model.cfg.depth_attention):
+    if cfg.depth_oracle and not model.cfg.depth_gate:
         raise ValueError(f"--depth-oracle gates the depth-aware attention: {cfg.checkpoint} has none "
                          "(trained without --depth-bins, or with --depth-attention off)")
     ds = open_dataset(cfg.data, split=cfg.split, fit=ModelInput.of(model.cfg))
@@ -162,8 +162,8 @@ def swarms_of(s: Setting, num_uavs: int) -> list[tuple[list[int], list[int]]]:
     return [([(u + i) % num_uavs for i in range(K)], [0]) for u in range(num_uavs)]
 
 
-def encode_frame(model: MCOP, f, depth_oracle: bool = False) -> tuple[dict[str, torch.Tensor], torch.Tensor,
-                                                                       torch.Tensor]:
+def encode_frame(model: MCOP, f,
+                 depth_oracle: bool = False) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
     """One swarm frame's UAVs encoded once, as `MCOP.exchange` takes them: the encoder outputs
     [1, K, ...], world_from_ego [1, K, 4, 4] and altitude [1, K]. With `depth_oracle`, each camera's
     first-hit depth on the stride-8 cells, from the frame's labels, gates the attention."""

@@ -196,8 +196,8 @@ def cpu_has_bf16() -> bool:
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if cfg.depth_oracle and not (cfg.depth_bins and cfg.depth_attention):
-        raise ValueError("depth_oracle gates the depth-aware attention with the labels' depth: it needs "
-                         "depth_bins > 0 and depth_attention")
+        raise ValueError("--depth-oracle gates the depth-aware attention with the labels' depth: pass "
+                         "--depth-bins N (and not --depth-attention off) with it")
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")

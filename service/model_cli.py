@@ -74,6 +74,29 @@ def _add_train(sub) -> None:
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
     p.add_argument("--collab", type=_on_off, default=True, help="on (default): train with peers; off: alone")
+    _add_network_flags(p)
+    _add_peer_flags(p)
+    _add_loss_flags(p)
+    p.add_argument("--amp", type=_on_off, default=False, metavar="on|off",
+                   help="bfloat16 autocast in the forward (1.4x faster steps on a CPU with AMX, 5.4x slower on one "
+                        "without native bfloat16, which gets a warning; the losses, the anchors' projection and "
+                        "the BEV warp stay float32); off (default)")
+    p.add_argument("--epochs", type=positive_int, default=6)
+    p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
+    p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--max-steps", type=positive_int, help="stop after this many steps (smoke runs)")
+    p.add_argument("--save-every", type=non_negative_int, default=100, metavar="STEPS",
+                   help="write OUT/last.pt every STEPS steps as well as at each epoch's end, so a killed run "
+                        "resumes close to where it stopped (default 100; 0: at epoch ends only)")
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
+
+
+def _add_network_flags(p: argparse.ArgumentParser) -> None:
+    """`train`'s flags that choose the network (MCOPConfig)."""
     p.add_argument("--compress", default="aar", choices=["aar", "avg", "conv", "none"])
     p.add_argument("--aar-straight-through", type=_on_off, default=True, metavar="on|off",
                    help="on (default): the task loss also reaches AAR's occupancy logits through the valid "
@@ -107,6 +130,10 @@ def _add_train(sub) -> None:
     p.add_argument("--query-downsample", type=whole_numbers("X,Y,Z"), metavar="X,Y,Z",
                    help="output cells per voxel query along x, y, z (default: the preset's, tiny 2,2,4); each must "
                         "divide the output grid. 2,2,2 gives twice the tiny preset's query layers")
+
+
+def _add_peer_flags(p: argparse.ArgumentParser) -> None:
+    """`train`'s flags for what peers send in training and the wire it goes through."""
     p.add_argument("--threshold", type=_unit_float, default=0.8, help="DMPG support threshold ξ (default 0.8)")
     p.add_argument("--select", default="dmpg", choices=["dmpg", "full"],
                    help="what peers send in training: dmpg (default) or full (every cell; the DMPG ablation)")
@@ -119,6 +146,10 @@ def _add_train(sub) -> None:
                    help="share trimmed to a byte budget drawn between an empty and the full blob (default 0.25)")
     p.add_argument("--wire-drop", type=_share, default=0.1, metavar="SHARE",
                    help="share of transmissions that never arrive (default 0.1)")
+
+
+def _add_loss_flags(p: argparse.ArgumentParser) -> None:
+    """`train`'s auxiliary heads and loss weights."""
     p.add_argument("--image-classes", type=_on_off, default=False, metavar="on|off",
                    help="on: an auxiliary head learns each pixel's class from the labels (training only, not "
                         "exported); off (default)")
@@ -131,22 +162,6 @@ def _add_train(sub) -> None:
                    help="weight of the depth head's cross-entropy, with --depth-bins (default 1)")
     p.add_argument("--image-class-weight", type=_weight, default=0.5, metavar="WEIGHT",
                    help="weight of the image class head's cross-entropy, with --image-classes on (default 0.5)")
-    p.add_argument("--amp", type=_on_off, default=False, metavar="on|off",
-                   help="bfloat16 autocast in the forward (1.4x faster steps on a CPU with AMX, 5.4x slower on one "
-                        "without native bfloat16, which gets a warning; the losses, the anchors' projection and "
-                        "the BEV warp stay float32); off (default)")
-    p.add_argument("--epochs", type=positive_int, default=6)
-    p.add_argument("--lr", type=float, help="peak learning rate (default: tiny 1e-3, paper 2e-4)")
-    p.add_argument("--batch-frames", type=positive_int, default=1, help="swarm frames per step")
-    p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument("--max-steps", type=positive_int, help="stop after this many steps (smoke runs)")
-    p.add_argument("--save-every", type=non_negative_int, default=100, metavar="STEPS",
-                   help="write OUT/last.pt every STEPS steps as well as at each epoch's end, so a killed run "
-                        "resumes close to where it stopped (default 100; 0: at epoch ends only)")
-    p.add_argument("--no-augment", action="store_true")
-    p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_train)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -155,9 +170,6 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if not args.depth_attention and not args.depth_bins:
         raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
-    if args.depth_oracle and not (args.depth_bins and args.depth_attention):
-        raise CliError("--depth-oracle gates the depth-aware attention: pass --depth-bins N (and not "
-                       "--depth-attention off) with it")
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,

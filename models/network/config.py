@@ -83,6 +83,11 @@ class MCOPConfig:
         return 3 + self.fpn_extra_levels
 
     @property
+    def depth_gate(self) -> bool:
+        """True when the depth head gates the image attention (depth.py), so that a known depth can stand in."""
+        return self.depth_bins > 0 and self.depth_attention
+
+    @property
     def stride8_level(self) -> int:
         """Index of the stride-8 FPN level, which the depth, image class and line-of-sight heads read."""
         return 1 if self.first_stride == 4 else 0

@@ -66,9 +66,9 @@ class MCOP(nn.Module):
         feats = self.fpn(self.backbone(x))
         fine = feats[self.cfg.stride8_level]  # the stride-8 map [B·N, C, H/8, W/8] of the image heads
         depth = None if self.depth is None else self.depth(fine)
-        gate = depth if self.cfg.depth_attention else None  # else the depth head only learns (a training target)
+        gate = depth if self.cfg.depth_gate else None  # else the depth head only learns (a training target)
         if known_depth is not None:
-            if gate is None:
+            if not self.cfg.depth_gate:
                 raise ValueError("known_depth gates the depth-aware attention: the model needs depth_bins > 0 "
                                  "and depth_attention")
             gate = known_depth_logits(known_depth.flatten(0, 1).to(depth.dtype), self.cfg.depth_bins,
