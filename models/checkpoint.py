@@ -32,8 +32,9 @@ def config_to_dict(cfg: MCOPConfig) -> dict:
 
 # what a field added since a checkpoint was written means there: the behaviour before the field
 # (the export's fingerprint leaves a field out at this value, so older models keep theirs)
-LEGACY_DEFAULTS = {"depth_bins": 0, "depth_max": 120.0, "depth_attention": True, "image_classes": False,
-                   "ray_depth": False, "line_of_sight": False, "first_stride": 8}
+LEGACY_DEFAULTS = {"depth_bins": 0, "depth_max": 120.0, "depth_attention": True, "depth_prior": False,
+                   "ground_gate": False, "image_classes": False, "ray_depth": False, "line_of_sight": False,
+                   "first_stride": 8}
 
 
 def config_from_dict(d: dict) -> MCOPConfig:

@@ -44,6 +44,8 @@ class TrainConfig:
     depth_bins: int = 0  # depth-aware Voxel-Image Attention with this many bins (network/depth.py); 0: off
     depth_attention: bool = True  # with depth_bins; False: the depth head is a training target only
     depth_oracle: bool = False  # with depth_bins: the labels' first-hit depth gates the attention (a diagnostic)
+    depth_prior: bool = False  # with depth_bins: the depth head reads the ground plane's depth (network/depth.py)
+    ground_gate: bool = False  # with the depth gate and image_classes: the gate takes the plane on ground pixels
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
@@ -133,7 +135,8 @@ def build_model(cfg: TrainConfig) -> MCOP:
     overrides = {k: v for k, v in chosen.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
-                         depth_attention=cfg.depth_attention, image_classes=cfg.image_classes,
+                         depth_attention=cfg.depth_attention, depth_prior=cfg.depth_prior,
+                         ground_gate=cfg.ground_gate, image_classes=cfg.image_classes,
                          ray_depth=cfg.ray_depth, line_of_sight=cfg.line_of_sight, **overrides)
     return MCOP(net)
 
@@ -204,6 +207,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     rank = torch.distributed.get_rank() if distributed else 0
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(cfg.seed)
+    model = build_model(cfg)  # before anything is written: a network config it refuses leaves no run folder
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -211,7 +215,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         print("warning: --amp on, but this CPU has no native bfloat16 (AVX512-BF16 or AMX): autocast emulates it "
               "and steps are several times slower than float32 (5.4x on a 2-core AMD EPYC); use --amp off",
               file=sys.stderr)
-    model = build_model(cfg).to(device)
+    model = model.to(device)
     data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed,
                              ModelInput.of(model.cfg),
                              model.cfg.depth_max if model.cfg.depth_bins or model.cfg.image_classes else None)

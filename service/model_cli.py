@@ -111,6 +111,13 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
                    help="with --depth-bins: on, the labels' first-hit depth gates the image attention in place of "
                         "the depth head, the ceiling of depth-aware attention (a diagnostic with ground truth in; "
                         "evaluate it with eval --depth-oracle; docs/MODEL.md, \"Depth\"); off (default)")
+    p.add_argument("--depth-prior", type=_on_off, default=False, metavar="on|off",
+                   help="with --depth-bins: on, the depth head also reads where each pixel's ray meets the ground "
+                        "plane, from the calibration (docs/MODEL.md, \"Depth\"); off (default)")
+    p.add_argument("--ground-gate", type=_on_off, default=False, metavar="on|off",
+                   help="with --depth-bins and --image-classes on: on, the depth gate takes the ground plane's depth "
+                        "on the pixels the image class head calls ground, road or nothing (docs/MODEL.md, "
+                        "\"Depth\"); off (default)")
     p.add_argument("--ray-depth", type=_on_off, default=False, metavar="on|off",
                    help="on: the image attention mixes what each camera's anchors sample with their depth along "
                         "its rays (docs/MODEL.md, \"Depth\"); off (default)")
@@ -170,10 +177,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if not args.depth_attention and not args.depth_bins:
         raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
+    if args.depth_prior and not args.depth_bins:
+        raise CliError("--depth-prior on is an input of the depth head: pass --depth-bins N with it")
+    if args.ground_gate and not (args.depth_bins and args.depth_attention and args.image_classes):
+        raise CliError("--ground-gate on mixes the ground plane into the depth gate where the image class head sees "
+                       "ground: pass --depth-bins N and --image-classes on with it (and not --depth-attention off)")
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,
-                         ray_depth=args.ray_depth,
+                         depth_prior=args.depth_prior, ground_gate=args.ground_gate, ray_depth=args.ray_depth,
                          line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
                          query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,

@@ -39,6 +39,12 @@ class MCOPConfig:
     # with depth_bins: True, the attention weighs its anchors by the depth head; False, the head is only
     # an auxiliary target of the backbone (training only, like image_classes, and not exported)
     depth_attention: bool = True
+    # with depth_bins, where each cell's ray meets the ground plane (the top of the labels' ground layer,
+    # z = one voxel), from the calibration (depth.py, `ground_plane_depth`). depth_prior: the depth head
+    # reads it; ground_gate: the gate takes it on the pixels the image class head calls ground, road or
+    # nothing, and the head's own depth elsewhere (needs image_classes and depth_attention)
+    depth_prior: bool = False
+    ground_gate: bool = False
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the stride-8 map for the decoder (line_of_sight.py)
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
@@ -63,6 +69,11 @@ class MCOPConfig:
                              f"and num_heads={self.num_heads}")
         if self.first_stride not in FIRST_STRIDES:
             raise ValueError(f"first_stride must be one of {FIRST_STRIDES}, got {self.first_stride}")
+        if self.depth_prior and not self.depth_bins:
+            raise ValueError("depth_prior is an input of the depth head: it needs depth_bins > 0")
+        if self.ground_gate and not (self.depth_gate and self.image_classes):
+            raise ValueError("ground_gate mixes the ground plane into the depth gate where the image class head "
+                             "sees ground: it needs depth_bins > 0, depth_attention and image_classes")
         if self.compress not in COMPRESS_MODES:
             raise ValueError(f"unknown compress mode {self.compress!r}; choose one of {COMPRESS_MODES}")
         if self.compress != "aar":  # only AAR has a valid mask; other modes store False, so configs compare equal

@@ -26,21 +26,33 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mcop_edge.runtime.classes import FREE, GROUND, ROAD
+from mcop_edge.runtime.grid import EgoGrid
+
 
 class DepthHead(nn.Module):
     """Stride-8 FPN map [B·N, C, h, w] → depth logits [B·N, bins + 1, h, w] (the last: nothing in the grid).
-    With `gate`, also the sharpness λ of `anchor_depth_weight`; without, the head is only a training target."""
+    With `gate`, also the sharpness λ of `anchor_depth_weight`; without, the head is only a training target.
+    With `prior`, the head also reads the ground plane's depth of each cell (`depth_prior`, bins + 1
+    channels beside the features), and only has to learn where something stands in front of the ground
+    (`MCOPConfig.depth_prior`)."""
 
-    def __init__(self, channels: int, bins: int, gate: bool = True) -> None:
+    def __init__(self, channels: int, bins: int, gate: bool = True, prior: bool = False) -> None:
         super().__init__()
         self.bins = bins
-        self.net = nn.Sequential(nn.Conv2d(channels, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels),
+        self.prior = prior
+        inputs = channels + (bins + 1 if prior else 0)
+        self.net = nn.Sequential(nn.Conv2d(inputs, channels, 3, padding=1, bias=False), nn.BatchNorm2d(channels),
                                  nn.ReLU(inplace=True), nn.Conv2d(channels, bins + 1, 1))
         if gate:  # a parameter nothing reads would stall DistributedDataParallel
             self.raw_sharpness = nn.Parameter(torch.tensor(-2.0))  # λ = softplus(-2) = 0.127 at the start
 
-    def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        return self.net(feat)
+    def forward(self, feat: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """feat [B·N, C, h, w], prior [B·N, bins + 1, h, w] exactly when the head has one."""
+        if (prior is None) == self.prior:
+            raise ValueError("this depth head " + ("reads a ground-plane prior: pass it" if self.prior
+                                                   else "has no ground-plane prior: pass None"))
+        return self.net(feat if prior is None else torch.cat([feat, prior], 1))
 
     @property
     def sharpness(self) -> torch.Tensor:
@@ -77,6 +89,51 @@ def anchor_depth_weight(depth_logits: torch.Tensor, anchors_uv: torch.Tensor, an
     return torch.exp(sharpness * torch.log(ratio)).view(B, N, Q, A)
 
 
+def _det3(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """det[a, b, c] = a · (b × c) of 3-vectors [..., 3] (broadcast) → [...]."""
+    return (a[..., 0] * (b[..., 1] * c[..., 2] - b[..., 2] * c[..., 1])
+            + a[..., 1] * (b[..., 2] * c[..., 0] - b[..., 0] * c[..., 2])
+            + a[..., 2] * (b[..., 0] * c[..., 1] - b[..., 1] * c[..., 0]))
+
+
+def ground_plane_depth(ego_to_pixel: torch.Tensor, cells_hw: tuple[int, int], stride: int,
+                       grid: EgoGrid) -> torch.Tensor:
+    """Camera z [B·N, h, w] in m at which the ray through the centre of each cell of a stride-`stride`
+    map of `cells_hw` (h, w) meets the top of `grid`'s ground layer (the plane z = one voxel, EgoGrid)
+    inside the grid's footprint; −1 where it meets it behind the camera, outside the footprint, or
+    not at all. ego_to_pixel [B·N, 4, 4]. Cell centres as `image_targets.cell_centres`, so this is
+    the first-hit target (`image_targets.first_hit`) of a world with nothing on the ground.
+
+    With m_i the columns of ego_to_pixel's first three rows, a point (x, y, g) of the plane is seen
+    at x·m_0 + y·m_1 + q = d·r, q = g·m_2 + m_3, r = (u, v, 1); Cramer's rule gives
+    d = det[m_0, m_1, q] / D, x = −det[q, m_1, r] / D, y = −det[m_0, q, r] / D, D = det[m_0, m_1, r].
+    Standard ONNX ops only (no matrix inverse): the encoder graph computes it from its input."""
+    h, w = cells_hw
+    P = ego_to_pixel[:, :3, :].float()  # [B·N, 3, 4]
+    m0, m1 = P[:, None, None, :, 0], P[:, None, None, :, 1]  # [B·N, 1, 1, 3]
+    q = grid.voxel_size[2] * P[:, None, None, :, 2] + P[:, None, None, :, 3]
+    u = (torch.arange(w, dtype=P.dtype, device=P.device) + 0.5) * stride - 0.5  # [w]
+    v = (torch.arange(h, dtype=P.dtype, device=P.device) + 0.5) * stride - 0.5  # [h]
+    r = torch.stack([u.expand(h, w), v[:, None].expand(h, w), torch.ones(h, w, dtype=P.dtype, device=P.device)],
+                    -1)  # [h, w, 3]
+    D = _det3(m0, m1, r)  # [B·N, h, w]
+    meets = D.abs() > 1e-9
+    D = torch.where(meets, D, torch.ones_like(D))
+    d, x, y = _det3(m0, m1, q) / D, -_det3(q, m1, r) / D, -_det3(m0, q, r) / D
+    ex, ey, _ = grid.extent
+    inside = meets & (d > 0) & (x.abs() < ex / 2) & (y.abs() < ey / 2)
+    return torch.where(inside, d, torch.full_like(d, -1.0))
+
+
+def depth_prior(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:
+    """What a depth map [B·N, h, w] in m says, as the depth head's classes [B·N, bins + 1, h, w]:
+    `bin_interpolation` where 0 < d < depth_max, else all of it in the last class ("nothing in the
+    grid"). Each cell's channels sum to 1."""
+    inside = ((depth > 0) & (depth < depth_max)).to(depth.dtype)  # [B·N, h, w]
+    near = bin_interpolation(depth, bins, depth_max) * inside[..., None]  # [B·N, h, w, bins]
+    return torch.cat([near, (1.0 - inside)[..., None]], -1).permute(0, 3, 1, 2)
+
+
 def known_depth_logits(depth: torch.Tensor, bins: int, depth_max: float, spill: float = 0.02) -> torch.Tensor:
     """Depth logits [B·N, bins + 1, h, w] that know the depth: each pixel's first-hit camera z [B·N, h, w]
     in m (inf: nothing inside the grid) put into its bin (the last class past `depth_max` or at inf),
@@ -88,6 +145,17 @@ def known_depth_logits(depth: torch.Tensor, bins: int, depth_max: float, spill: 
     b = torch.where(torch.isfinite(depth), b, torch.full_like(b, bins)).long()
     onehot = F.one_hot(b, bins + 1).permute(0, 3, 1, 2).to(depth.dtype)  # [B·N, bins + 1, h, w]
     return torch.log(onehot * (1.0 - spill) + (1.0 - onehot) * (spill / bins))
+
+
+def ground_mixed_logits(depth_logits: torch.Tensor, prior: torch.Tensor, class_logits: torch.Tensor) -> torch.Tensor:
+    """The gate's depth logits [B·N, bins + 1, h, w] with `MCOPConfig.ground_gate`: the ground plane's depth
+    `prior` [B·N, bins + 1, h, w] where the image class head's class_logits [B·N, classes, h, w] see
+    ground, road or nothing, the depth head's own elsewhere, mixed by that probability p:
+    log(p · prior + (1 − p) · softmax(depth_logits)), floored at 1e-6. A building pixel keeps the
+    head's depth, which the plane would put behind the facade."""
+    cls = class_logits.softmax(1)
+    p = (cls[:, GROUND] + cls[:, ROAD] + cls[:, FREE])[:, None]  # [B·N, 1, h, w]
+    return torch.log((p * prior + (1.0 - p) * depth_logits.softmax(1)).clamp(min=1e-6))
 
 
 RAY_DEPTH_SCALE = 100.0  # m: `RayDepthMix` reads the anchors' camera z as d / 100

@@ -10,10 +10,10 @@ from mcop_edge.runtime.bev_warp import BevGeometry
 
 from . import bev_warp
 from .aar import AAR
-from .backbone import FPN, ResNet
+from .backbone import FIRST_LEVEL_STRIDE, FPN, ResNet
 from .cafi import CAFI, OccupancyHead, aggregate
 from .config import MCOPConfig
-from .depth import DepthHead, known_depth_logits
+from .depth import DepthHead, depth_prior, ground_mixed_logits, ground_plane_depth, known_depth_logits
 from .dmpg import DMPG
 from .image_aux import ImageClassHead
 from .line_of_sight import LineOfSight
@@ -34,7 +34,8 @@ class MCOP(nn.Module):
                                     num_levels=cfg.num_levels, first_stride=cfg.first_stride, anchors=cfg.anchors,
                                     image_points=cfg.image_points, voxel_points=cfg.voxel_points,
                                     layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims, ray_depth=cfg.ray_depth))
-        self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins, cfg.depth_attention) if cfg.depth_bins else None
+        self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins, cfg.depth_attention,
+                               cfg.depth_prior) if cfg.depth_bins else None
         self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes) if cfg.image_classes else None
         self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,
                        cfg.aar_straight_through)
@@ -65,14 +66,7 @@ class MCOP(nn.Module):
         x = (x - self.mean) / self.std
         feats = self.fpn(self.backbone(x))
         fine = feats[self.cfg.stride8_level]  # the stride-8 map [B·N, C, H/8, W/8] of the image heads
-        depth = None if self.depth is None else self.depth(fine)
-        gate = depth if self.cfg.depth_gate else None  # else the depth head only learns (a training target)
-        if known_depth is not None:
-            if not self.cfg.depth_gate:
-                raise ValueError("known_depth gates the depth-aware attention: the model needs depth_bins > 0 "
-                                 "and depth_attention")
-            gate = known_depth_logits(known_depth.flatten(0, 1).to(depth.dtype), self.cfg.depth_bins,
-                                      self.cfg.depth_max)  # [B·N, bins + 1, h0, w0]
+        depth, image_classes, gate = self._image_heads(fine, ego_to_pixel, known_depth)
         sharpness = 1.0 if gate is None else self.depth.sharpness
         occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_max, sharpness)
         bev, occ_logits = self.aar(occ)
@@ -81,9 +75,32 @@ class MCOP(nn.Module):
             out["los_feat"] = self.los(fine, ego_to_pixel.float(), (W, H))
         if depth is not None:
             out["depth_logits"] = depth.unflatten(0, (B, N))
-        if self.image_classes is not None:
-            out["image_class_logits"] = self.image_classes(fine).unflatten(0, (B, N))
+        if image_classes is not None:
+            out["image_class_logits"] = image_classes.unflatten(0, (B, N))
         return out
+
+    def _image_heads(self, fine: torch.Tensor, ego_to_pixel: torch.Tensor, known_depth: torch.Tensor | None
+                     ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+        """The heads on the stride-8 map fine [B·N, C, h0, w0] (ego_to_pixel [B, N, 4, 4], known_depth as
+        in `encode`): depth logits [B·N, bins + 1, h0, w0], image class logits [B·N, classes, h0, w0]
+        (None without the head) and the logits that gate the image attention (None: no gate)."""
+        prior = None
+        if self.cfg.depth_prior or self.cfg.ground_gate:
+            ground = ground_plane_depth(ego_to_pixel.flatten(0, 1), fine.shape[-2:], FIRST_LEVEL_STRIDE,
+                                        self.cfg.output_grid)  # [B·N, h0, w0]
+            prior = depth_prior(ground, self.cfg.depth_bins, self.cfg.depth_max)  # [B·N, bins + 1, h0, w0]
+        depth = None if self.depth is None else self.depth(fine, prior if self.cfg.depth_prior else None)
+        image_classes = None if self.image_classes is None else self.image_classes(fine)  # [B·N, classes, h0, w0]
+        gate = depth if self.cfg.depth_gate else None  # else the depth head only learns (a training target)
+        if self.cfg.ground_gate:
+            gate = ground_mixed_logits(depth, prior, image_classes)
+        if known_depth is not None:
+            if not self.cfg.depth_gate:
+                raise ValueError("known_depth gates the depth-aware attention: the model needs depth_bins > 0 "
+                                 "and depth_attention")
+            gate = known_depth_logits(known_depth.flatten(0, 1).to(depth.dtype), self.cfg.depth_bins,
+                                      self.cfg.depth_max)  # [B·N, bins + 1, h0, w0]
+        return depth, image_classes, gate
 
     def mask(self, bev_feat: torch.Tensor, altitude: torch.Tensor) -> dict[str, torch.Tensor]:
         """bev_feat [B, C_bev, Y', X'], altitude [B] m → quality, support, request [B, Y', X']."""

@@ -18,11 +18,14 @@ from mcop_edge.models.network.depth import (
     bin_interpolation,
     depth_bin_target,
     depth_loss,
+    depth_prior,
+    ground_mixed_logits,
+    ground_plane_depth,
     known_depth_logits,
 )
 from mcop_edge.models.network.mcop import MCOP
 from mcop_edge.runtime import geometry as G
-from mcop_edge.runtime.classes import FREE
+from mcop_edge.runtime.classes import BUILDING, FREE, GROUND
 from mcop_edge.runtime.grid import EgoGrid
 
 
@@ -145,6 +148,143 @@ def test_first_hit_of_a_camera_looking_down_on_a_slab_and_a_box():
     ego_from_cam = G.rigid(G.camera_mount(0.0, math.radians(-90.0)), np.array([0.0, 0.0, 5.0]))
     depth, cls = first_hit(sem, grid, G.ego_to_pixel(K, G.invert_rigid(ego_from_cam)), (2, 2), 4, 60.0)
     assert np.isinf(depth).all() and (cls == FREE).all()
+
+
+def test_ground_plane_depth_by_hand():
+    """Straight down from 21 m onto a ground layer 1 m thick: 20 m; looking up, or at the ground outside the
+    grid's footprint: −1."""
+    grid = EgoGrid((20, 20, 10), (1.0, 1.0, 1.0))  # x, y in [-10, 10]; the ground's top at z = 1
+    K = G.intrinsics(8, 8, math.radians(30.0))
+
+    def seen(yaw_deg, pitch_deg, xyz):
+        cam = G.rigid(G.camera_mount(math.radians(yaw_deg), math.radians(pitch_deg)), np.array(xyz, float))
+        e2p = torch.tensor(G.ego_to_pixel(K, G.invert_rigid(cam)), dtype=torch.float32)[None]
+        return ground_plane_depth(e2p, (2, 2), 4, grid)[0]
+
+    assert seen(0, 90, [0, 0, 21]).flatten().tolist() == pytest.approx([20.0] * 4, abs=1e-4)
+    assert (seen(0, -90, [0, 0, 5]) == -1).all()
+    assert (seen(0, 90, [30, 0, 21]) == -1).all()  # under the camera, but 20 m past the grid's edge
+    # level, 1 m above the plane: the top row (v = 1.5) looks above the horizon; the bottom row (v = 5.5) looks
+    # 2 pixels below the centre row (3.5), so it meets the plane at camera z = 1 m · f / 2 (7.46 m, inside)
+    f = 4.0 / math.tan(math.radians(15.0))
+    assert seen(0, 0, [0, 0, 2]).flatten().tolist() == pytest.approx([-1.0, -1.0, f / 2, f / 2], abs=1e-4)
+
+
+def test_ground_plane_depth_is_the_first_hit_of_an_empty_world():
+    """On an oblique camera over a grid with nothing but its ground layer, the plane's depth is the ray march's
+    first hit (`first_hit` samples every `step` m, so it is at most one step further), and both agree on
+    which cells see the ground inside the grid."""
+    grid = EgoGrid((64, 64, 8), (1.5625, 1.5625, 1.6))  # the tiny preset's 100 m footprint
+    sem = np.full(grid.shape, FREE, np.uint8)
+    sem[:, :, 0] = 1
+    e2p = _rig(1)[0, 0].numpy().astype(np.float64)
+    march, _ = first_hit(sem, grid, e2p, (16, 32), 8, 120.0, step=0.05)
+    plane = ground_plane_depth(torch.from_numpy(e2p)[None], (16, 32), 8, grid)[0].numpy()
+    hit = np.isfinite(march)
+    assert 0.2 < hit.mean() < 0.9  # the footprint's edge is in view: both kinds of cell are tested
+    assert ((plane > 0) != hit).sum() <= 2  # at most a ray grazing the footprint's edge between two samples
+    both = hit & (plane > 0)
+    assert np.all(march[both] - plane[both] >= -1e-3) and np.all(march[both] - plane[both] <= 0.05 + 1e-3)
+
+
+def test_depth_prior_by_hand():
+    # 4 bins of 10 m: centres 5, 15, 25, 35; the last class is "nothing in the grid"
+    d = torch.tensor([[[5.0, 20.0, 2.0], [-1.0, 40.0, 39.0]]])  # [1, 2, 3] m
+    p = depth_prior(d, 4, 40.0)
+    assert p.shape == (1, 5, 2, 3)
+    assert p[0, :, 0, 0].tolist() == [1.0, 0.0, 0.0, 0.0, 0.0]
+    assert p[0, :, 0, 1].tolist() == pytest.approx([0.0, 0.5, 0.5, 0.0, 0.0])
+    assert p[0, :, 0, 2].tolist() == [1.0, 0.0, 0.0, 0.0, 0.0]  # clamped to the first centre
+    assert p[0, :, 1, 0].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]  # no ground in the grid
+    assert p[0, :, 1, 1].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]  # at depth_max: past it
+    assert p[0, :, 1, 2].tolist() == [0.0, 0.0, 0.0, 1.0, 0.0]
+    assert p.sum(1).flatten().tolist() == pytest.approx([1.0] * 6)
+
+
+def _prior_model() -> MCOP:
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", depth_bins=16, depth_prior=True)).eval()
+    torch.nn.init.constant_(model.depth.raw_sharpness, 0.5)
+    return model
+
+
+def test_the_depth_head_reads_the_ground_plane_of_the_calibration():
+    """With depth_prior, the depth logits follow the camera's pose (the image is the same); without, they do not.
+    The head refuses a prior it was not built for, and the config one without depth bins."""
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    K = G.intrinsics(256, 128, math.radians(80.0))
+    higher = torch.tensor(G.ego_to_pixel(K, G.invert_rigid(G.rigid(G.camera_mount(0.0, math.radians(50.0)),
+                                                                  np.array([0.0, 0.0, 75.0])))),
+                          dtype=torch.float32)[None, None]
+    with torch.no_grad():
+        a, b = (_prior_model().encode(images, e2p)["depth_logits"] for e2p in (_rig(1), higher))
+        plain = MCOP(network_config("tiny", depth_bins=16)).eval()
+        c, d = (plain.encode(images, e2p)["depth_logits"] for e2p in (_rig(1), higher))
+    assert float((a - b).abs().max()) > 1e-2
+    assert torch.equal(c, d)
+    assert _prior_model().depth.net[0].in_channels == 64 + 17
+    with pytest.raises(ValueError, match="has no ground-plane prior"):
+        plain.depth(torch.zeros(1, 64, 16, 32), torch.zeros(1, 17, 16, 32))
+    with pytest.raises(ValueError, match="it needs depth_bins > 0"):
+        network_config("tiny", depth_prior=True)
+
+
+def test_exported_encoder_of_a_depth_prior_model_runs_in_onnxruntime(tmp_path):
+    model = _prior_model()
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    assert _runtime_form_error(model, images, _rig(1)) < 1e-5
+    assert _exported_encoder_error(model, tmp_path / "encoder.onnx") < 1e-4
+
+
+def test_ground_mixed_logits_by_hand():
+    prior = torch.tensor([0.0, 0.5, 0.5, 0.0]).view(1, 4, 1, 1).expand(1, 4, 1, 3)  # 3 bins + nothing
+    head = torch.log(torch.tensor([0.1, 0.2, 0.3, 0.4])).view(1, 4, 1, 1).expand(1, 4, 1, 3)
+    classes = torch.full((1, 7, 1, 3), -30.0)
+    classes[0, GROUND, 0, 0] = classes[0, BUILDING, 0, 1] = 0.0  # pixel 0 ground, 1 building, 2 half road, half free
+    classes[0, 5, 0, 2] = classes[0, FREE, 0, 2] = 0.0
+    p = ground_mixed_logits(head, prior, classes).exp()[0, :, 0]  # [4, 3]
+    assert p[:, 0].tolist() == pytest.approx([1e-6, 0.5, 0.5, 1e-6], abs=1e-7)
+    assert p[:, 1].tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4], abs=1e-6)
+    assert p[:, 2].tolist() == pytest.approx([1e-6, 0.5, 0.5, 1e-6], abs=1e-7)  # road and nothing count as ground
+
+
+def test_the_ground_gate_takes_the_plane_where_the_image_heads_see_ground():
+    """--ground-gate on: on the pixels the image class head calls ground, the features do not depend on the depth
+    head (the plane stands in); on the pixels it calls building, they do."""
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", depth_bins=16, image_classes=True, ground_gate=True)).eval()
+    torch.nn.init.constant_(model.depth.raw_sharpness, 0.5)
+    last = model.image_classes.net[3]
+    torch.nn.init.zeros_(last.weight)
+    feats = {}
+    for seen in (GROUND, BUILDING):
+        with torch.no_grad():
+            last.bias.fill_(-20.0)
+            last.bias[seen] = 20.0
+            torch.nn.init.normal_(model.depth.net[3].weight, std=1.0)
+            a = model.encode(images, _rig(1))["occ_feat"]
+            torch.nn.init.normal_(model.depth.net[3].weight, std=5.0)  # another depth head
+            feats[seen] = (a, model.encode(images, _rig(1))["occ_feat"])
+    assert torch.allclose(*feats[GROUND], atol=1e-5)
+    assert float((feats[BUILDING][0] - feats[BUILDING][1]).abs().max()) > 1e-2
+    assert float((feats[GROUND][0] - feats[BUILDING][0]).abs().max()) > 1e-2
+    with pytest.raises(ValueError, match="it needs depth_bins > 0, depth_attention and image_classes"):
+        network_config("tiny", depth_bins=16, ground_gate=True)
+
+
+def test_exported_encoder_of_a_ground_gate_model_runs_in_onnxruntime(tmp_path):
+    import onnx
+
+    torch.manual_seed(0)
+    model = MCOP(network_config("tiny", depth_bins=16, image_classes=True, ground_gate=True)).eval()
+    torch.nn.init.normal_(model.depth.net[3].weight, std=1.0)
+    torch.nn.init.constant_(model.depth.raw_sharpness, 0.5)
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    assert _runtime_form_error(model, images, _rig(1)) < 1e-5
+    assert _exported_encoder_error(model, tmp_path / "encoder.onnx") < 1e-4
+    names = [i.name for i in onnx.load(str(tmp_path / "encoder.onnx")).graph.initializer]
+    assert any("image_classes" in n for n in names)  # the gate reads the image class head on the drone
 
 
 def march_every_sample(semantics, grid, ego_to_pixel, cells_hw, stride, depth_max, step):

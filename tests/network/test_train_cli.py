@@ -158,6 +158,30 @@ def test_train_with_the_depth_head_as_a_target_only(tiny_bench, tmp_path):
     assert r.returncode == 2 and "pass --depth-bins N with it" in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_train_with_the_ground_plane_prior(tiny_bench, tmp_path):
+    """--depth-prior on: the depth head reads the ground plane; --ground-gate on: the gate takes it on ground
+    pixels (what they change: test_depth.py). They need --depth-bins (and the gate, --image-classes), and a
+    resumed run cannot drop them."""
+    out = tmp_path / "prior"
+    r = train_steps(tiny_bench, out, 1, "--depth-bins", "8", "--depth-prior", "on")
+    assert r.returncode == 0, r.stderr
+    model, _ = load_model(out / "model.pt")
+    assert model.cfg.depth_prior and model.depth.net[0].in_channels == model.cfg.embed_dims + 9
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--resume")
+    assert r.returncode == 2 and "depth_prior" in r.stderr
+    r = train_steps(tiny_bench, tmp_path / "gate", 1, "--depth-bins", "8", "--image-classes", "on",
+                    "--ground-gate", "on")
+    assert r.returncode == 0, r.stderr
+    assert load_model(tmp_path / "gate" / "model.pt")[0].cfg.ground_gate
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-prior", "on")
+    assert r.returncode == 2 and "--depth-prior on is an input of the depth head" in r.stderr
+    for flags in ((), ("--depth-bins", "8"), ("--image-classes", "on"),
+                  ("--depth-bins", "8", "--image-classes", "on", "--depth-attention", "off")):
+        r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--ground-gate", "on", *flags)
+        assert r.returncode == 2 and "pass --depth-bins N and --image-classes on with it" in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def test_train_and_eval_with_the_depth_oracle(tiny_bench, tmp_path):
     """--depth-oracle on: the labels' first-hit depth gates the attention in training and in eval; both refuse
     it without the depth gate, and resume refuses a change."""
