@@ -172,9 +172,6 @@ def _add_loss_flags(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    tr = need_extra("mcop_edge.models.train", "train")
-    from mcop_edge.models.data.reader import DatasetError
-
     if not args.depth_attention and not args.depth_bins:
         raise CliError("--depth-attention off is about the depth head: pass --depth-bins N with it")
     if args.depth_prior and not args.depth_bins:
@@ -182,6 +179,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.ground_gate and not (args.depth_bins and args.depth_attention and args.image_classes):
         raise CliError("--ground-gate on mixes the ground plane into the depth gate where the image class head sees "
                        "ground: pass --depth-bins N and --image-classes on with it (and not --depth-attention off)")
+    tr = need_extra("mcop_edge.models.train", "train")
+    from mcop_edge.models.data.reader import DatasetError
+
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,

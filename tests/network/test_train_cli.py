@@ -175,10 +175,9 @@ def test_train_with_the_ground_plane_prior(tiny_bench, tmp_path):
     assert load_model(tmp_path / "gate" / "model.pt")[0].cfg.ground_gate
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-prior", "on")
     assert r.returncode == 2 and "--depth-prior on is an input of the depth head" in r.stderr
-    for flags in ((), ("--depth-bins", "8"), ("--image-classes", "on"),
-                  ("--depth-bins", "8", "--image-classes", "on", "--depth-attention", "off")):
-        r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--ground-gate", "on", *flags)
-        assert r.returncode == 2 and "pass --depth-bins N and --image-classes on with it" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--ground-gate", "on", "--depth-bins",
+            "8")  # each condition of MCOPConfig's own check: test_depth.py
+    assert r.returncode == 2 and "pass --depth-bins N and --image-classes on with it" in r.stderr
     assert not (tmp_path / "x").exists()
 
 
