@@ -22,10 +22,12 @@ every labelled dataset supervises it, not only those with LiDAR or a mesh. docs/
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mcop_edge.models.data.image_targets import cell_centres
 from mcop_edge.runtime.classes import FREE, GROUND, ROAD
 from mcop_edge.runtime.grid import EgoGrid
 
@@ -101,8 +103,8 @@ def ground_plane_depth(ego_to_pixel: torch.Tensor, cells_hw: tuple[int, int], st
     """Camera z [B·N, h, w] in m at which the ray through the centre of each cell of a stride-`stride`
     map of `cells_hw` (h, w) meets the top of `grid`'s ground layer (the plane z = one voxel, EgoGrid)
     inside the grid's footprint; −1 where it meets it behind the camera, outside the footprint, or
-    not at all. ego_to_pixel [B·N, 4, 4]. Cell centres as `image_targets.cell_centres`, so this is
-    the first-hit target (`image_targets.first_hit`) of a world with nothing on the ground.
+    not at all. ego_to_pixel [B·N, 4, 4]. The cells' centres are `image_targets.cell_centres`, so this
+    is the first-hit target (`image_targets.first_hit`) of a world with nothing on the ground.
 
     With m_i the columns of ego_to_pixel's first three rows, a point (x, y, g) of the plane is seen
     at x·m_0 + y·m_1 + q = d·r, q = g·m_2 + m_3, r = (u, v, 1); Cramer's rule gives
@@ -112,10 +114,8 @@ def ground_plane_depth(ego_to_pixel: torch.Tensor, cells_hw: tuple[int, int], st
     P = ego_to_pixel[:, :3, :].float()  # [B·N, 3, 4]
     m0, m1 = P[:, None, None, :, 0], P[:, None, None, :, 1]  # [B·N, 1, 1, 3]
     q = grid.voxel_size[2] * P[:, None, None, :, 2] + P[:, None, None, :, 3]
-    u = (torch.arange(w, dtype=P.dtype, device=P.device) + 0.5) * stride - 0.5  # [w]
-    v = (torch.arange(h, dtype=P.dtype, device=P.device) + 0.5) * stride - 0.5  # [h]
-    r = torch.stack([u.expand(h, w), v[:, None].expand(h, w), torch.ones(h, w, dtype=P.dtype, device=P.device)],
-                    -1)  # [h, w, 3]
+    u, v = cell_centres(cells_hw, stride)  # [h·w] each, row-major: constants of the graph
+    r = torch.tensor(np.stack([u, v, np.ones_like(u)], -1).reshape(h, w, 3), dtype=P.dtype, device=P.device)
     D = _det3(m0, m1, r)  # [B·N, h, w]
     meets = D.abs() > 1e-9
     D = torch.where(meets, D, torch.ones_like(D))
