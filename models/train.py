@@ -26,7 +26,7 @@ from .data.source import ModelInput, open_dataset, spread
 from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.config import network_config
 from .network.dmpg import DMPGConfig
-from .network.losses import LossConfig, class_weights, mcop_loss
+from .network.losses import LossConfig, class_weights, height_weights, mcop_loss
 from .network.mcop import MCOP
 from .network.wire import WireConfig
 
@@ -54,6 +54,7 @@ class TrainConfig:
     first_stride: int | None = None  # the FPN's first stride, 4 or 8; None: the preset's (8)
     image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
+    height_weights: bool = False  # the focal term weighs a class more at the levels where it is rare (losses.py)
     affinity: float = 0.0  # weight of the scene-class affinity terms (losses.py); 0: off
     depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
     image_class_weight: float = LossConfig.image_class_weight  # of the image class head's, with image_classes
@@ -72,6 +73,7 @@ class TrainConfig:
     loader_workers: int = 1
     save_every: int = 100  # steps between writes of last.pt inside an epoch (it is also written at each epoch's end)
     resume: bool = False
+    init: str | None = None  # start from this checkpoint's weights (the same network), with a new schedule
 
 
 # The paper trains with 2e-4 at 8 frames per step on GPUs; the tiny preset steps on one swarm frame
@@ -80,14 +82,18 @@ class TrainConfig:
 DEFAULT_LR = {"tiny": 1e-3, "paper": 2e-4}
 
 
-def supervised_counts(ds, collab: bool, frames: int = 100) -> list[int]:
-    """Voxels per class inside the supervision mask over up to `frames` frames spread over `ds`."""
-    counts = np.zeros(7, np.int64)
+def supervised_counts(ds, collab: bool, frames: int = 100) -> np.ndarray:
+    """Voxels per class and height level [7, Z] inside the supervision mask over up to `frames` frames
+    spread over `ds` (labels [K, X, Y, Z])."""
+    counts = None
     for scene, frame in spread(ds.keys, frames):
         f = ds.load(scene, frame, images=False)
-        mask = f.mask_swarm if collab else f.mask_camera
-        counts += np.bincount(f.semantics[mask], minlength=7)
-    return counts.tolist()
+        mask = f.mask_swarm if collab else f.mask_camera  # [K, X, Y, Z]
+        levels = np.broadcast_to(np.arange(mask.shape[-1]), mask.shape)[mask]
+        per = np.bincount(f.semantics[mask].astype(np.int64) * mask.shape[-1] + levels,
+                          minlength=7 * mask.shape[-1]).reshape(7, mask.shape[-1])
+        counts = per if counts is None else counts + per
+    return counts
 
 
 class SwarmTorchDataset(Dataset):
@@ -145,20 +151,36 @@ def build_model(cfg: TrainConfig) -> MCOP:
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
 RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "affinity",
                 "depth_weight", "image_class_weight", "amp", "wire", "wire_int8_share", "wire_trim_share",
-                "wire_drop_share", "depth_oracle")
+                "wire_drop_share", "depth_oracle", "init", "height_weights")
+
+
+def network_diffs(state: dict, model: MCOP, where: str) -> list[str]:
+    """What `model`'s network config has other than the checkpoint `state`'s, one 'field: ...' each."""
+    saved = config_from_dict(state["config"])
+    return [f"{f.name}: {getattr(saved, f.name)!r} in {where}, {getattr(model.cfg, f.name)!r} now"
+            for f in dataclasses.fields(saved) if getattr(saved, f.name) != getattr(model.cfg, f.name)]
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
     """ValueError naming what differs when `cfg` would continue `state` with another model or schedule."""
-    saved = config_from_dict(state["config"])
-    diffs = [f"{f.name}: {getattr(saved, f.name)!r} in the run, {getattr(model.cfg, f.name)!r} now"
-             for f in dataclasses.fields(saved) if getattr(saved, f.name) != getattr(model.cfg, f.name)]
+    diffs = network_diffs(state, model, "the run")
     old = state.get("train", {})
     diffs += [f"{k}: {old[k]!r} in the run, {getattr(cfg, k)!r} now"
               for k in RESUME_FIXED if k in old and old[k] != getattr(cfg, k)]
     if diffs:
         raise ValueError(f"--resume continues {cfg.out} with other settings than it was started with ("
                          + "; ".join(diffs) + "); pass the original flags or choose another --out")
+
+
+def load_init(model: MCOP, path: str) -> None:
+    """`model` takes the weights of the checkpoint at `path` (--init), which must hold the same network:
+    a ValueError naming what differs otherwise. Only the weights: the optimizer and schedule start anew."""
+    state = read_checkpoint(path)
+    diffs = network_diffs(state, model, path)
+    if diffs:
+        raise ValueError(f"--init {path} holds another network than these flags build (" + "; ".join(diffs)
+                         + "); pass the flags it was trained with")
+    model.load_state_dict(state["model"])
 
 
 def wire_config(cfg: TrainConfig) -> WireConfig | None:
@@ -208,6 +230,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(cfg.seed)
     model = build_model(cfg)  # before anything is written: a network config it refuses leaves no run folder
+    if cfg.init:
+        load_init(model, cfg.init)  # a resumed run then takes last.pt's weights over these
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -242,9 +266,12 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         sched.load_state_dict(state["scheduler"])
         step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
         torch.set_rng_state(state["torch_rng"])
-    weights = class_weights(supervised_counts(data.ds, cfg.collab))
-    loss_cfg = LossConfig(class_weight=weights, lovasz_weight=cfg.lovasz, affinity_weight=cfg.affinity,
-                          depth_weight=cfg.depth_weight, image_class_weight=cfg.image_class_weight)
+    counts = supervised_counts(data.ds, cfg.collab)  # [7, Z]
+    weights = class_weights(counts.sum(1).tolist())
+    heights = height_weights(counts.tolist()) if cfg.height_weights else None
+    loss_cfg = LossConfig(class_weight=weights, height_weight=heights, lovasz_weight=cfg.lovasz,
+                          affinity_weight=cfg.affinity, depth_weight=cfg.depth_weight,
+                          image_class_weight=cfg.image_class_weight)
     wire = wire_config(cfg)
     from tqdm import tqdm
 
@@ -304,7 +331,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                "world_size": torch.distributed.get_world_size() if distributed else 1, "train": dataclasses.asdict(cfg)}
     if rank == 0:
         save_checkpoint(out / "model.pt", model, step=step, seconds=seconds, train=dataclasses.asdict(cfg))
-        (out / "train.json").write_text(json.dumps({**summary, "class_weight": weights, "lr": lr}, indent=1) + "\n")
+        record = {**summary, "class_weight": weights, "height_weight": heights, "lr": lr}
+        (out / "train.json").write_text(json.dumps(record, indent=1) + "\n")
     if distributed:
         torch.distributed.destroy_process_group()
     return summary

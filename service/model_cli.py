@@ -91,6 +91,9 @@ def _add_train(sub) -> None:
                         "resumes close to where it stopped (default 100; 0: at epoch ends only)")
     p.add_argument("--no-augment", action="store_true")
     p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
+    p.add_argument("--init", metavar="CHECKPOINT",
+                   help="start from a trained checkpoint's weights (a fine-tune: pass the flags of the network it "
+                        "holds); the optimizer and the learning-rate schedule start anew")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 
@@ -165,6 +168,10 @@ def _add_loss_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--affinity", type=_weight, default=0.0, metavar="WEIGHT",
                    help="add scene-class affinity (each class's precision, recall and specificity, and the same "
                         "for occupancy) with this weight (docs/MODEL.md); 0 (default): off")
+    p.add_argument("--height-weights", type=_on_off, default=False, metavar="on|off",
+                   help="on: the focal term weighs each class's voxels more at the heights where the class is rare "
+                        "(the tops of buses, trees and towers), each class keeping its total weight "
+                        "(docs/MODEL.md, \"Losses\"); off (default)")
     p.add_argument("--depth-weight", type=_weight, default=1.0, metavar="WEIGHT",
                    help="weight of the depth head's cross-entropy, with --depth-bins (default 1)")
     p.add_argument("--image-class-weight", type=_weight, default=0.5, metavar="WEIGHT",
@@ -189,14 +196,15 @@ def cmd_train(args: argparse.Namespace) -> int:
                          line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
                          query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
-                         affinity=args.affinity,
+                         affinity=args.affinity, height_weights=args.height_weights,
                          image_classes=args.image_classes, depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,
                          threshold=args.threshold,
                          select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,
                          wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,
                          lr=args.lr, batch_frames=args.batch_frames,
-                         seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume)
+                         seed=args.seed, augment=not args.no_augment, max_steps=args.max_steps, resume=args.resume,
+                         init=args.init)
     if (Path(args.out) / "last.pt").exists() and not args.resume:
         raise CliError(f"{args.out} already holds a run (last.pt); pass --resume to continue it, "
                        "or choose another --out")

@@ -31,6 +31,7 @@ class LossConfig:
     occupancy_weight: float = 1.0  # auxiliary occupancy BCE
     perception_weight: float = 0.5  # DMPG perception BCE
     class_weight: tuple[float, ...] | None = None  # per class (see class_weights); None: all 1
+    height_weight: tuple[tuple[float, ...], ...] | None = None  # [class][level] factor (height_weights); None: 1
     depth_weight: float = 1.0  # cross-entropy of the depth head (depth.py), when the model has one
     image_class_weight: float = 0.5  # cross-entropy of the image-plane class head (image_aux.py), if any
     lovasz_weight: float = 0.0  # Lovász-softmax on the semantics inside the supervision mask; 0: off
@@ -38,13 +39,18 @@ class LossConfig:
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gamma: float,
-               class_weight: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean focal loss over masked voxels; logits [M, classes, ...], target [M, ...] long, mask bool."""
+               class_weight: torch.Tensor | None = None, height_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean focal loss over masked voxels; logits [M, classes, ...], target [M, ...] long, mask bool.
+    class_weight [classes] weighs each voxel by its true class; height_weight [classes, Z] (targets
+    [M, Z, Y, X]) by its class at its level as well."""
     logp = F.log_softmax(logits, 1)
     logp_t = logp.gather(1, target[:, None])[:, 0]
     loss = -((1 - logp_t.exp()) ** gamma) * logp_t
     if class_weight is not None:
         loss = loss * class_weight[target]
+    if height_weight is not None:
+        level = torch.arange(target.shape[1], device=target.device)[:, None, None]  # [Z, 1, 1]
+        loss = loss * height_weight[target, level]
     m = mask.to(loss.dtype)
     return (loss * m).sum() / m.sum().clamp(min=1.0)
 
@@ -109,6 +115,21 @@ def class_weights(counts: list[int] | torch.Tensor) -> tuple[float, ...]:
     return tuple(float(x) for x in w / w.mean())
 
 
+def height_weights(counts: list[list[int]] | torch.Tensor, clip: float = 4.0) -> tuple[tuple[float, ...], ...]:
+    """Per class and height level, a factor on the class weight from voxel counts [classes, Z]: over
+    the levels where class c occurs, mean_c / n_cz (a class's voxels weigh more at the heights where it
+    is rare: the tops of buses, trees and towers), clipped to [1 / clip, clip] and scaled so that
+    Σ_z n_cz · factor_cz = n_c (each class keeps its total weight; it only moves between levels).
+    1 where a class does not occur."""
+    n = torch.as_tensor(counts, dtype=torch.float64)  # [C, Z]
+    present = n > 0
+    mean = n.sum(1) / present.sum(1).clamp(min=1)  # [C], over the levels where the class occurs
+    raw = torch.where(present, mean[:, None] / n.clamp(min=1.0), torch.ones_like(n)).clamp(1 / clip, clip)
+    scale = n.sum(1) / (n * raw).sum(1).clamp(min=1e-12)  # [C]
+    f = torch.where(present, raw * scale[:, None], torch.ones_like(n))
+    return tuple(tuple(float(x) for x in row) for row in f)
+
+
 def coarse_occupancy(semantics: torch.Tensor, observed: torch.Tensor,
                      downsample: tuple[int, int, int]) -> tuple[torch.Tensor, torch.Tensor]:
     """From labels [M, X, Y, Z] and an observation mask [M, X, Y, Z]: occupancy of each voxel query
@@ -146,7 +167,11 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     target = sem.permute(0, 3, 2, 1)  # [M, Z, Y, X]
     mask = supervision.flatten(0, 1).permute(0, 3, 2, 1)
     weight = None if cfg.class_weight is None else torch.tensor(cfg.class_weight, device=logits.device)
-    seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight)
+    height = None if cfg.height_weight is None else torch.tensor(cfg.height_weight, device=logits.device)
+    if height is not None and height.shape != (logits.shape[1], target.shape[1]):
+        raise ValueError(f"height weights of shape {tuple(height.shape)} for {logits.shape[1]} classes and "
+                         f"{target.shape[1]} levels")
+    seg = focal_loss(logits, target, mask, cfg.focal_gamma, weight, height)
     lovasz = affinity = None
     if cfg.lovasz_weight or cfg.affinity_weight:
         picked = mask.flatten()

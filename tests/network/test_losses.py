@@ -97,3 +97,58 @@ def test_scene_class_affinity_is_zero_when_right_and_punishes_a_class_smeared_in
     # class 2, absent from the target, is not averaged; its probability still costs the others' recall
     leaked = right * 0.9 + torch.tensor([0.0, 0.0, 0.1])
     assert float(scene_class_affinity(leaked, target, free=0)[0]) == pytest.approx(-log(0.9), rel=1e-5)
+
+
+def test_height_weights_by_hand():
+    from mcop_edge.models.network.losses import height_weights
+
+    # class 0 over three levels (mean 20): 20 / 10, 20 / 40, 20 / 10 = 2, 0.5, 2; Σ n · f = 20 + 20 + 20 = 60 = n
+    # class 1 only at level 0: 1 there and where it does not occur; class 2 nowhere: all 1
+    f = height_weights([[10, 40, 10], [7, 0, 0], [0, 0, 0]])
+    assert f[0] == pytest.approx((2.0, 0.5, 2.0)) and f[1] == (1.0, 1.0, 1.0) and f[2] == (1.0, 1.0, 1.0)
+    # clipped to [1/4, 4] first (mean 35: 35 / 1 = 35 → 4, 35 / 69 → 0.507), then scaled so Σ n · f = 70:
+    # 1 · 4 + 69 · 35 / 69 = 39, scale 70 / 39
+    f = height_weights([[1, 69]])
+    assert f[0] == pytest.approx((4 * 70 / 39, 35 / 69 * 70 / 39))
+    assert 1 * f[0][0] + 69 * f[0][1] == pytest.approx(70)
+
+
+def test_focal_loss_with_height_weights_by_hand():
+    from math import log
+
+    from mcop_edge.models.network.losses import focal_loss
+
+    # two voxels, one per level ([M, Z, Y, X] = [1, 2, 1, 1]), both class 1 at p = 0.5: focal (γ = 2) 0.25 · ln 2
+    logits = torch.zeros(1, 2, 2, 1, 1)
+    target = torch.ones(1, 2, 1, 1, dtype=torch.long)
+    mask = torch.ones(1, 2, 1, 1, dtype=torch.bool)
+    cls = torch.tensor([1.0, 3.0])
+    height = torch.tensor([[1.0, 1.0], [0.5, 2.0]])  # class 1: 0.5 at level 0, 2 at level 1
+    each = 0.25 * log(2)
+    assert float(focal_loss(logits, target, mask, 2.0, cls)) == pytest.approx(3 * each)
+    assert float(focal_loss(logits, target, mask, 2.0, cls, height)) == pytest.approx(3 * each * (0.5 + 2.0) / 2)
+    mask[0, 1] = False  # only level 0 counts
+    assert float(focal_loss(logits, target, mask, 2.0, cls, height)) == pytest.approx(3 * each * 0.5)
+
+
+def test_supervised_counts_per_level_on_a_generated_scene(tiny_bench):
+    import numpy as np
+
+    from mcop_edge.models.data.source import open_dataset
+    from mcop_edge.models.network.losses import height_weights
+    from mcop_edge.models.train import supervised_counts
+    from mcop_edge.runtime.classes import FREE, GROUND
+
+    ds = open_dataset(tiny_bench["out"], split="train")
+    counts = supervised_counts(ds, collab=True)  # [7, Z]
+    frames = [ds.load(s, f, images=False) for s, f in ds.keys]  # 4 frames: all of them are counted
+    z = frames[0].semantics.shape[-1]
+    assert counts.shape == (7, z)
+    for level in (0, 1, z - 1):
+        direct = sum(np.bincount(f.semantics[..., level][f.mask_swarm[..., level]], minlength=7) for f in frames)
+        assert counts[:, level].tolist() == direct.tolist()
+    assert counts[GROUND, 1:].sum() == 0 and counts[GROUND, 0] > 0 and counts[FREE, 0] == 0  # the ground slab
+    alone = supervised_counts(ds, collab=False)
+    assert (alone <= counts).all() and alone.sum() < counts.sum()  # mask_camera ⊂ mask_swarm
+    factors = np.array(height_weights(counts.tolist()))
+    assert (factors * counts).sum(1) == pytest.approx(counts.sum(1))  # each class keeps its total weight

@@ -362,3 +362,30 @@ def test_train_with_first_stride_4_keeps_it_and_the_image_heads_on_stride_8(tiny
     assert r.returncode == 2 and "first_stride: 4 in the run, 8 now" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--first-stride", "16")
     assert r.returncode == 2 and "--first-stride" in r.stderr
+
+
+def test_train_from_a_checkpoint_with_init_and_with_height_weights(tiny_bench, tmp_path):
+    first = tmp_path / "first"
+    assert train_steps(tiny_bench, first, 1, "--seed", "3").returncode == 0
+    start, _ = load_model(first / "model.pt")
+    # another seed's initialisation, a rate too small to move the weights: the fine-tune ends where it began
+    tuned = tmp_path / "tuned"
+    r = train_steps(tiny_bench, tuned, 1, "--init", str(first / "model.pt"), "--lr", "1e-12", "--height-weights", "on")
+    assert r.returncode == 0, r.stderr
+    end, state = load_model(tuned / "model.pt")
+    for (name, a), (_, b) in zip(start.named_parameters(), end.named_parameters()):
+        assert torch.allclose(a, b, atol=1e-6), name
+    assert state["train"]["init"] == str(first / "model.pt") and state["train"]["height_weights"]
+    summary = json.loads((tuned / "train.json").read_text())
+    heights = summary["height_weight"]
+    assert len(heights) == 7 and {len(row) for row in heights} == {start.cfg.output_grid.shape[2]}
+    assert heights[1] == [1.0] * len(heights[1])  # ground lies in one level: nothing to move
+    assert json.loads((first / "train.json").read_text())["height_weight"] is None
+    r = train_steps(tiny_bench, tuned, 2, "--init", str(first / "model.pt"), "--lr", "1e-12", "--resume")
+    assert r.returncode == 2 and "height_weights: True in the run, False now" in r.stderr
+    # another network than the checkpoint's, or no checkpoint: refused before a run folder is made
+    r = train_steps(tiny_bench, tmp_path / "other", 1, "--init", str(first / "model.pt"), "--compress", "avg")
+    assert r.returncode == 2 and "holds another network" in r.stderr and "compress: 'aar' in" in r.stderr
+    r = train_steps(tiny_bench, tmp_path / "none", 1, "--init", str(tmp_path / "missing.pt"))
+    assert r.returncode == 2 and "not found" in r.stderr
+    assert not (tmp_path / "other").exists() and not (tmp_path / "none").exists()
