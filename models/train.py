@@ -183,6 +183,16 @@ def load_init(model: MCOP, path: str) -> None:
     model.load_state_dict(state["model"])
 
 
+def loss_config(cfg: TrainConfig, ds) -> LossConfig:
+    """The run's losses: class weights from the supervised voxels of `ds`, and with `height_weights`
+    a factor per class and level from the same counts (losses.py)."""
+    counts = supervised_counts(ds, cfg.collab)  # [7, Z]
+    heights = height_weights(counts.tolist()) if cfg.height_weights else None
+    return LossConfig(class_weight=class_weights(counts.sum(1).tolist()), height_weight=heights,
+                      lovasz_weight=cfg.lovasz, affinity_weight=cfg.affinity, depth_weight=cfg.depth_weight,
+                      image_class_weight=cfg.image_class_weight)
+
+
 def wire_config(cfg: TrainConfig) -> WireConfig | None:
     """The wire a run trains through, None without `cfg.wire`."""
     if not cfg.wire:
@@ -266,12 +276,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
         sched.load_state_dict(state["scheduler"])
         step, epoch0, seconds0 = state["step"], state["epoch"], state.get("seconds", 0.0)
         torch.set_rng_state(state["torch_rng"])
-    counts = supervised_counts(data.ds, cfg.collab)  # [7, Z]
-    weights = class_weights(counts.sum(1).tolist())
-    heights = height_weights(counts.tolist()) if cfg.height_weights else None
-    loss_cfg = LossConfig(class_weight=weights, height_weight=heights, lovasz_weight=cfg.lovasz,
-                          affinity_weight=cfg.affinity, depth_weight=cfg.depth_weight,
-                          image_class_weight=cfg.image_class_weight)
+    loss_cfg = loss_config(cfg, data.ds)
     wire = wire_config(cfg)
     from tqdm import tqdm
 
@@ -331,7 +336,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
                "world_size": torch.distributed.get_world_size() if distributed else 1, "train": dataclasses.asdict(cfg)}
     if rank == 0:
         save_checkpoint(out / "model.pt", model, step=step, seconds=seconds, train=dataclasses.asdict(cfg))
-        record = {**summary, "class_weight": weights, "height_weight": heights, "lr": lr}
+        record = {**summary, "class_weight": loss_cfg.class_weight, "height_weight": loss_cfg.height_weight,
+                  "lr": lr}
         (out / "train.json").write_text(json.dumps(record, indent=1) + "\n")
     if distributed:
         torch.distributed.destroy_process_group()
