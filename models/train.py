@@ -240,9 +240,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(cfg.seed)
     model = build_model(cfg)  # before anything is written: a network config it refuses leaves no run folder
-    if cfg.init:
-        load_init(model, cfg.init)  # a resumed run then takes last.pt's weights over these
     out = Path(cfg.out)
+    if cfg.init and not (cfg.resume and (out / "last.pt").is_file()):  # a resumed run takes last.pt's weights
+        load_init(model, cfg.init)
     out.mkdir(parents=True, exist_ok=True)
 
     if cfg.amp and device.type == "cpu" and not cpu_has_bf16():
