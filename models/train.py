@@ -52,6 +52,7 @@ class TrainConfig:
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
     first_stride: int | None = None  # the FPN's first stride, 4 or 8; None: the preset's (8)
+    head_activation: str | None = None  # the occupancy head's, softplus or relu; None: the preset's (softplus)
     image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
     height_weights: bool = False  # the focal term weighs a class more at the levels where it is rare (losses.py)
@@ -137,6 +138,7 @@ class SwarmTorchDataset(Dataset):
 def build_model(cfg: TrainConfig) -> MCOP:
     chosen = {"query_downsample": None if cfg.query_downsample is None else tuple(cfg.query_downsample),
               "backbone_width": cfg.backbone_width, "first_stride": cfg.first_stride,
+              "head_activation": cfg.head_activation,
               "image_size": None if cfg.image_size is None else tuple(cfg.image_size)}
     overrides = {k: v for k, v in chosen.items() if v is not None}  # None: the preset's
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),

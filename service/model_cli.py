@@ -134,6 +134,9 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
                    help="the FPN's first stride: 8 (default; the image attention reads strides 8, 16, 32) or 4 "
                         "(4, 8, 16: twice the pixels per car across; stride 32 only enters the FPN's top-down sum; "
                         "docs/MODEL.md, \"Which lever matters\")")
+    p.add_argument("--head-activation", choices=["softplus", "relu"], metavar="softplus|relu",
+                   help="the occupancy head's hidden activation: softplus (default, the paper's) or relu, which "
+                        "onnxruntime fuses into the convolution before it (docs/MODEL.md, \"Which lever matters\")")
     p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
                    help="the model's camera image size (default: the preset's, tiny 256,128); frames of another "
                         "size are resized to cover it and centre-cropped, the intrinsics with them")
@@ -195,7 +198,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                          depth_prior=args.depth_prior, ground_gate=args.ground_gate, ray_depth=args.ray_depth,
                          line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
-                         query_downsample=args.query_downsample, image_size=args.image_size, lovasz=args.lovasz,
+                         head_activation=args.head_activation, query_downsample=args.query_downsample,
+                         image_size=args.image_size, lovasz=args.lovasz,
                          affinity=args.affinity, height_weights=args.height_weights,
                          image_classes=args.image_classes, depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,

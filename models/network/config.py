@@ -8,6 +8,7 @@ from mcop_edge.runtime.grid import EgoGrid
 
 from .aar import COMPRESS_MODES
 from .backbone import FIRST_STRIDES
+from .cafi import HEAD_ACTIVATIONS
 from .dmpg import DMPGConfig
 
 
@@ -59,6 +60,9 @@ class MCOPConfig:
     fuse_channels: int = 32
     decoder_channels: int = 16
     head_hidden: int = 128
+    # the occupancy head's hidden activation: the paper's softplus, or relu, which onnxruntime fuses into
+    # the convolution before it (the softplus is a fifth of the fusion graph on the CPU: docs/EXPORT.md)
+    head_activation: str = "softplus"
     num_classes: int = 7
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # RGB, on [0, 1] images
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
@@ -74,6 +78,8 @@ class MCOPConfig:
         if self.ground_gate and not (self.depth_gate and self.image_classes):
             raise ValueError("ground_gate mixes the ground plane into the depth gate where the image class head "
                              "sees ground: it needs depth_bins > 0, depth_attention and image_classes")
+        if self.head_activation not in HEAD_ACTIVATIONS:
+            raise ValueError(f"unknown head_activation {self.head_activation!r}; choose one of {HEAD_ACTIVATIONS}")
         if self.compress not in COMPRESS_MODES:
             raise ValueError(f"unknown compress mode {self.compress!r}; choose one of {COMPRESS_MODES}")
         if self.compress != "aar":  # only AAR has a valid mask; other modes store False, so configs compare equal

@@ -115,3 +115,35 @@ def test_exported_encoder_of_a_first_stride_4_model_equals_the_reference(tmp_pat
     session = ort.InferenceSession(str(tmp_path / "encoder.onnx"), providers=["CPUExecutionProvider"])
     occ, _ = session.run(None, {"images": images[0].numpy(), "ego_to_pixel": e2p[0].numpy()})
     assert _rel(torch.from_numpy(occ), ref["occ_feat"][0]) < 1e-4
+
+
+def test_a_relu_head_exports_without_softplus_and_equals_the_reference(tmp_path):
+    """`head_activation="relu"`: the runtime form keeps the Relu (no Log in the fusion graph, where
+    the softplus head has one), and onnxruntime computes the reference's logits for both heads."""
+    import onnx
+    import onnxruntime as ort
+
+    from mcop_edge.export.graphs import graph_io
+    from mcop_edge.export.to_onnx import _export_graph
+
+    torch.manual_seed(0)
+    ops = {}
+    for activation in ("relu", "softplus"):
+        model = MCOP(network_config("tiny", head_activation=activation)).eval()
+        torch.nn.init.normal_(model.head.mlp[0].bias, std=1.0)  # hidden units on both sides of 0
+        path = tmp_path / f"fusion-{activation}.onnx"
+        io = graph_io(model)["fusion"]
+        _export_graph(runtime_form(model), "fusion", io, path, 17)
+        ops[activation] = {n.op_type for n in onnx.load(str(path)).graph.node}
+        occ_spec, received_spec, _ = io[0]
+        occ = torch.randn(occ_spec.shape)  # [C, Z', Y', X']
+        received = torch.randn(received_spec.shape)  # [C_bev, Y', X']
+        cells = (torch.rand(received_spec.shape[1:]) < 0.5).to(torch.uint8)
+        with torch.no_grad():
+            ref = model.fuse(occ[None], received[None], cells[None] > 0)[0]
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        logits = session.run(["logits"], {"occ_feat": occ.numpy(), "received": received.numpy(),
+                                          "received_mask": cells.numpy()})[0]
+        assert _rel(torch.from_numpy(logits), ref) < 1e-5, activation
+    assert "Relu" in ops["relu"] and not {"Log", "Softplus"} & ops["relu"], sorted(ops["relu"])
+    assert "Log" in ops["softplus"]  # (both have an Exp: the confidence's softmax)

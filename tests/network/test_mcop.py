@@ -153,14 +153,18 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
         load_model(tmp_path / "old.pt")
     state = torch.load(tmp_path / "m.pt", weights_only=False)
     del state["config"]["first_stride"]  # a checkpoint from before the field: the pyramid from stride 8
+    del state["config"]["head_activation"]  # and the paper's softplus head
     torch.save(state, tmp_path / "before.pt")
-    assert load_model(tmp_path / "before.pt")[0].cfg.first_stride == 8
+    before = load_model(tmp_path / "before.pt")[0]
+    assert before.cfg.first_stride == 8 and before.cfg.head_activation == "softplus"
+    assert isinstance(before.head.mlp[1], torch.nn.Softplus)
 
 
 @pytest.mark.parametrize("kw,message", [({"embed_dims": 30, "num_heads": 4}, "divisible by num_heads"),
                                         ({"compress": "zip"}, "unknown compress mode"),
                                         ({"query_downsample": (3, 2, 4)}, "not divisible"),
-                                        ({"first_stride": 2}, "first_stride must be one of")])
+                                        ({"first_stride": 2}, "first_stride must be one of"),
+                                        ({"head_activation": "gelu"}, "unknown head_activation 'gelu'")])
 def test_bad_configs_raise_value_error(kw, message):
     with pytest.raises(ValueError, match=message):
         micro(**kw)

@@ -364,6 +364,19 @@ def test_train_with_first_stride_4_keeps_it_and_the_image_heads_on_stride_8(tiny
     assert r.returncode == 2 and "--first-stride" in r.stderr
 
 
+def test_train_with_a_relu_head_keeps_it_in_the_checkpoint(tiny_bench, tmp_path):
+    out = tmp_path / "relu"
+    r = train_steps(tiny_bench, out, 1, "--head-activation", "relu")
+    assert r.returncode == 0, r.stderr
+    model, state = load_model(out / "model.pt")
+    assert model.cfg.head_activation == "relu" and state["train"]["head_activation"] == "relu"
+    assert isinstance(model.head.mlp[1], torch.nn.ReLU)
+    r = train_steps(tiny_bench, out, 2, "--resume")  # without it, the softplus head: another model
+    assert r.returncode == 2 and "head_activation: 'relu' in the run, 'softplus' now" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--head-activation", "tanh")
+    assert r.returncode == 2 and "--head-activation" in r.stderr
+
+
 def test_train_from_a_checkpoint_with_init_and_with_height_weights(tiny_bench, tmp_path):
     first = tmp_path / "first"
     assert train_steps(tiny_bench, first, 1, "--seed", "3").returncode == 0
