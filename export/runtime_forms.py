@@ -13,8 +13,8 @@ What changes, and why (docs/EXPORT.md, "Shaped for the runtime"):
 - **Cross-Voxel Attention**: one GridSample over every (z-slice, head); the constant reference
   points and the offset scaling are folded into the offset projection.
 - **Occupancy head**: Softplus, which onnxruntime computes element by element, as
-  Relu(y) + Log(1 + Exp(-|y|)) in chunks along z that stay in cache (a Relu head keeps its Relu,
-  which onnxruntime fuses into the convolution).
+  Relu(y) + Log(1 + Exp(-|y|)) in chunks along z that stay in cache (a Relu or SiLU head keeps its
+  activation; onnxruntime fuses a Relu into the convolution).
 """
 
 from __future__ import annotations
@@ -159,21 +159,21 @@ class FastCrossVoxelAttention(nn.Module):
 
 class FastOccupancyHead(nn.Module):
     """`OccupancyHead` as 1 × 1 × 1 convolutions in chunks along z, with Softplus(y) written as
-    Relu(y) + Log(1 + Exp(-|y|)); a Relu head keeps its Relu, which onnxruntime fuses into the Conv."""
+    Relu(y) + Log(1 + Exp(-|y|)); another activation stays as it is (onnxruntime fuses a Relu into
+    the Conv)."""
 
     def __init__(self, ref: OccupancyHead, chunks: int = HEAD_CHUNKS) -> None:
         super().__init__()
         self.mlp = copy.deepcopy(ref.mlp)
         self.chunks = chunks
-        self.softplus = isinstance(ref.mlp[1], nn.Softplus)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, C, Z, Y, X] → logits [B, classes, Z, Y, X]."""
-        first, _, second = self.mlp
+        first, act, second = self.mlp
         outs = []
         for part in x.chunk(min(self.chunks, x.shape[2]), dim=2):
             y = first(part)
-            h = torch.relu(y) + torch.log(1.0 + torch.exp(-y.abs())) if self.softplus else torch.relu(y)
+            h = torch.relu(y) + torch.log(1.0 + torch.exp(-y.abs())) if isinstance(act, nn.Softplus) else act(y)
             outs.append(second(h))
         return torch.cat(outs, 2)
 

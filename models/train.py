@@ -52,7 +52,7 @@ class TrainConfig:
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
     first_stride: int | None = None  # the FPN's first stride, 4 or 8; None: the preset's (8)
-    head_activation: str | None = None  # the occupancy head's, softplus or relu; None: the preset's (softplus)
+    head_activation: str | None = None  # the occupancy head's: softplus, relu or silu; None: the preset's (softplus)
     image_size: tuple[int, int] | None = None  # the model's (W, H) per camera; None: the preset's (tiny 256 × 128)
     lovasz: float = 0.0  # weight of the Lovász-softmax term (losses.py); 0: off
     height_weights: bool = False  # the focal term weighs a class more at the levels where it is rare (losses.py)
@@ -156,11 +156,18 @@ RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment
                 "wire_drop_share", "depth_oracle", "init", "height_weights")
 
 
-def network_diffs(state: dict, model: MCOP, where: str) -> list[str]:
-    """What `model`'s network config has other than the checkpoint `state`'s, one 'field: ...' each."""
+# network fields without weights of their own, which a fine-tune (--init) may change: a trained softplus
+# head fine-tuned as silu keeps its quality (docs/RESULTS.md, "A cheaper activation in the occupancy head")
+INIT_MAY_CHANGE = ("head_activation",)
+
+
+def network_diffs(state: dict, model: MCOP, where: str, allowed: tuple[str, ...] = ()) -> list[str]:
+    """What `model`'s network config has other than the checkpoint `state`'s, one 'field: ...' each,
+    leaving out the fields `allowed` to differ."""
     saved = config_from_dict(state["config"])
     return [f"{f.name}: {getattr(saved, f.name)!r} in {where}, {getattr(model.cfg, f.name)!r} now"
-            for f in dataclasses.fields(saved) if getattr(saved, f.name) != getattr(model.cfg, f.name)]
+            for f in dataclasses.fields(saved)
+            if f.name not in allowed and getattr(saved, f.name) != getattr(model.cfg, f.name)]
 
 
 def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
@@ -175,10 +182,11 @@ def check_resumable(state: dict, model: MCOP, cfg: TrainConfig) -> None:
 
 
 def load_init(model: MCOP, path: str) -> None:
-    """`model` takes the weights of the checkpoint at `path` (--init), which must hold the same network:
-    a ValueError naming what differs otherwise. Only the weights: the optimizer and schedule start anew."""
+    """`model` takes the weights of the checkpoint at `path` (--init), which must hold the same network
+    but for the fields of INIT_MAY_CHANGE: a ValueError naming what differs otherwise. Only the weights:
+    the optimizer and schedule start anew."""
     state = read_checkpoint(path)
-    diffs = network_diffs(state, model, path)
+    diffs = network_diffs(state, model, path, allowed=INIT_MAY_CHANGE)
     if diffs:
         raise ValueError(f"--init {path} holds another network than these flags build (" + "; ".join(diffs)
                          + "); pass the flags it was trained with")

@@ -134,9 +134,9 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
                    help="the FPN's first stride: 8 (default; the image attention reads strides 8, 16, 32) or 4 "
                         "(4, 8, 16: twice the pixels per car across; stride 32 only enters the FPN's top-down sum; "
                         "docs/MODEL.md, \"Which lever matters\")")
-    p.add_argument("--head-activation", choices=["softplus", "relu"], metavar="softplus|relu",
-                   help="the occupancy head's hidden activation: softplus (default, the paper's) or relu, which "
-                        "onnxruntime fuses into the convolution before it (docs/MODEL.md, \"Which lever matters\")")
+    p.add_argument("--head-activation", choices=["softplus", "relu", "silu"], metavar="softplus|relu|silu",
+                   help="the occupancy head's hidden activation: softplus (default, the paper's), or relu or silu, "
+                        "which onnxruntime computes faster (docs/MODEL.md, \"Which lever matters\")")
     p.add_argument("--image-size", type=whole_numbers("W,H", least=32), metavar="W,H",
                    help="the model's camera image size (default: the preset's, tiny 256,128); frames of another "
                         "size are resized to cover it and centre-cropped, the intrinsics with them")

@@ -84,17 +84,18 @@ def _factor_steps(scale: tuple[int, int, int]) -> list[tuple[int, int, int]]:
     return steps
 
 
-HEAD_ACTIVATIONS = ("softplus", "relu")
+# the head's hidden activation: the paper's softplus, or one onnxruntime computes faster (docs/EXPORT.md)
+HEAD_ACTIVATIONS = {"softplus": nn.Softplus, "relu": nn.ReLU, "silu": nn.SiLU}
 
 
 class OccupancyHead(nn.Module):
-    """The paper's 2-layer MLP per voxel (hidden 128, softplus, or relu) → class logits [B, classes, Z, Y, X]."""
+    """The paper's 2-layer MLP per voxel (hidden 128, softplus or `activation`) → class logits [B, classes, Z, Y, X]."""
 
     def __init__(self, in_channels: int, num_classes: int = 7, hidden: int = 128,
                  activation: str = "softplus") -> None:
         super().__init__()
-        act = nn.Softplus() if activation == "softplus" else nn.ReLU()
-        self.mlp = nn.Sequential(nn.Conv3d(in_channels, hidden, 1), act, nn.Conv3d(hidden, num_classes, 1))
+        self.mlp = nn.Sequential(nn.Conv3d(in_channels, hidden, 1), HEAD_ACTIVATIONS[activation](),
+                                 nn.Conv3d(hidden, num_classes, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # the 1 × 1 × 1 convolutions as matrix products over channels-last voxels: the same function

@@ -60,8 +60,8 @@ class MCOPConfig:
     fuse_channels: int = 32
     decoder_channels: int = 16
     head_hidden: int = 128
-    # the occupancy head's hidden activation: the paper's softplus, or relu, which onnxruntime fuses into
-    # the convolution before it (the softplus is a fifth of the fusion graph on the CPU: docs/EXPORT.md)
+    # the occupancy head's hidden activation: the paper's softplus, or relu (onnxruntime fuses it into the
+    # convolution before it) or silu, both cheaper on the CPU (softplus is a fifth of the fusion graph: docs/EXPORT.md)
     head_activation: str = "softplus"
     num_classes: int = 7
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # RGB, on [0, 1] images
@@ -79,7 +79,8 @@ class MCOPConfig:
             raise ValueError("ground_gate mixes the ground plane into the depth gate where the image class head "
                              "sees ground: it needs depth_bins > 0, depth_attention and image_classes")
         if self.head_activation not in HEAD_ACTIVATIONS:
-            raise ValueError(f"unknown head_activation {self.head_activation!r}; choose one of {HEAD_ACTIVATIONS}")
+            raise ValueError(f"unknown head_activation {self.head_activation!r}; "
+                             f"choose one of {sorted(HEAD_ACTIVATIONS)}")
         if self.compress not in COMPRESS_MODES:
             raise ValueError(f"unknown compress mode {self.compress!r}; choose one of {COMPRESS_MODES}")
         if self.compress != "aar":  # only AAR has a valid mask; other modes store False, so configs compare equal

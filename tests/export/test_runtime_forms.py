@@ -117,9 +117,10 @@ def test_exported_encoder_of_a_first_stride_4_model_equals_the_reference(tmp_pat
     assert _rel(torch.from_numpy(occ), ref["occ_feat"][0]) < 1e-4
 
 
-def test_a_relu_head_exports_without_softplus_and_equals_the_reference(tmp_path):
-    """`head_activation="relu"`: the runtime form keeps the Relu (no Log in the fusion graph, where
-    the softplus head has one), and onnxruntime computes the reference's logits for both heads."""
+def test_relu_and_silu_heads_export_without_softplus_and_equal_the_reference(tmp_path):
+    """`head_activation` relu or silu: the runtime form keeps the activation (no Log in the fusion
+    graph, where the softplus head has one), and onnxruntime computes the reference's logits for
+    all three heads."""
     import onnx
     import onnxruntime as ort
 
@@ -128,7 +129,7 @@ def test_a_relu_head_exports_without_softplus_and_equals_the_reference(tmp_path)
 
     torch.manual_seed(0)
     ops = {}
-    for activation in ("relu", "softplus"):
+    for activation in ("relu", "silu", "softplus"):
         model = MCOP(network_config("tiny", head_activation=activation)).eval()
         torch.nn.init.normal_(model.head.mlp[0].bias, std=1.0)  # hidden units on both sides of 0
         path = tmp_path / f"fusion-{activation}.onnx"
@@ -146,4 +147,5 @@ def test_a_relu_head_exports_without_softplus_and_equals_the_reference(tmp_path)
                                           "received_mask": cells.numpy()})[0]
         assert _rel(torch.from_numpy(logits), ref) < 1e-5, activation
     assert "Relu" in ops["relu"] and not {"Log", "Softplus"} & ops["relu"], sorted(ops["relu"])
+    assert "Sigmoid" in ops["silu"] and not {"Log", "Softplus"} & ops["silu"], sorted(ops["silu"])
     assert "Log" in ops["softplus"]  # (both have an Exp: the confidence's softmax)
