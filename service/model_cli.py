@@ -93,7 +93,7 @@ def _add_train(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue OUT/last.pt")
     p.add_argument("--init", metavar="CHECKPOINT",
                    help="start from a trained checkpoint's weights (a fine-tune: pass the flags of the network it "
-                        "holds); the optimizer and the learning-rate schedule start anew")
+                        "holds; --head-activation may differ); the optimizer and the learning-rate schedule start anew")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
 
