@@ -170,11 +170,11 @@ class FastOccupancyHead(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [B, C, Z, Y, X] → logits [B, classes, Z, Y, X]."""
         first, act, second = self.mlp
+        softplus = isinstance(act, nn.Softplus)
         outs = []
         for part in x.chunk(min(self.chunks, x.shape[2]), dim=2):
             y = first(part)
-            h = torch.relu(y) + torch.log(1.0 + torch.exp(-y.abs())) if isinstance(act, nn.Softplus) else act(y)
-            outs.append(second(h))
+            outs.append(second(torch.relu(y) + torch.log(1.0 + torch.exp(-y.abs())) if softplus else act(y)))
         return torch.cat(outs, 2)
 
 

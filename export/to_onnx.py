@@ -43,7 +43,8 @@ from mcop_edge.runtime.manifest import GRAPH_NAMES, MANIFEST_FILE, MANIFEST_FORM
 
 OPSETS = range(17, 21)  # 17: LayerNormalization; 20 is what torch's exporters know best
 # graphs a provider runs faster in the reference form than in the runtime form (docs/EXPORT.md):
-# OpenVINO computes the head's Softplus natively (fusion 21 ms vs 27 ms on 2 cores)
+# OpenVINO computes the head's Softplus natively (fusion 21 ms vs 27 ms on 2 cores); for a relu or silu
+# head it is written too, not measured against the runtime form there (docs/RESULTS.md, 2026-12-24)
 REFERENCE_FOR = {"OpenVINOExecutionProvider": ("fusion",)}
 
 

@@ -251,7 +251,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     torch.manual_seed(cfg.seed)
     model = build_model(cfg)  # before anything is written: a network config it refuses leaves no run folder
     out = Path(cfg.out)
-    if cfg.init and not (cfg.resume and (out / "last.pt").is_file()):  # a resumed run takes last.pt's weights
+    resuming = cfg.resume and (out / "last.pt").is_file()
+    if cfg.init and not resuming:  # a resumed run takes last.pt's weights
         load_init(model, cfg.init)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -278,7 +279,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     total = schedule if cfg.max_steps is None else min(cfg.max_steps, schedule)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(schedule))
     step, epoch0, seconds0 = 0, 0, 0.0
-    if cfg.resume and (out / "last.pt").is_file():
+    if resuming:
         state = read_checkpoint(out / "last.pt")
         check_resumable(state, model, cfg)
         model.load_state_dict(state["model"])

@@ -134,6 +134,7 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
                    help="the FPN's first stride: 8 (default; the image attention reads strides 8, 16, 32) or 4 "
                         "(4, 8, 16: twice the pixels per car across; stride 32 only enters the FPN's top-down sum; "
                         "docs/MODEL.md, \"Which lever matters\")")
+    # the names of models/network/cafi.py's HEAD_ACTIVATIONS (the CLI does not import torch to parse flags)
     p.add_argument("--head-activation", choices=["softplus", "relu", "silu"], metavar="softplus|relu|silu",
                    help="the occupancy head's hidden activation: softplus (default, the paper's), or relu or silu, "
                         "which onnxruntime computes faster (docs/MODEL.md, \"Which lever matters\")")
