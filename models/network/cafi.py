@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 
 def aggregate(features: list[torch.Tensor], masks: list[torch.Tensor], like: torch.Tensor) -> tuple[torch.Tensor,
@@ -86,6 +87,7 @@ def _factor_steps(scale: tuple[int, int, int]) -> list[tuple[int, int, int]]:
 
 # the head's hidden activation: the paper's softplus, or one onnxruntime computes faster (docs/EXPORT.md)
 HEAD_ACTIVATIONS = {"softplus": nn.Softplus, "relu": nn.ReLU, "silu": nn.SiLU}
+TRAIN_CHUNK = 4096  # voxels per chunk of the head in training: its [4096, 128] hidden layer stays in cache
 
 
 class OccupancyHead(nn.Module):
@@ -100,7 +102,20 @@ class OccupancyHead(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # the 1 × 1 × 1 convolutions as matrix products over channels-last voxels: the same function
         # of the same weights, ~2× faster to train on CPU than Conv3d, whose batch-1 backward is slow
-        first, act, second = self.mlp
         y = x.permute(0, 2, 3, 4, 1)  # [B, Z, Y, X, C] (positive axes: the ONNX exporter writes them as given)
-        y = F.linear(act(F.linear(y, first.weight.flatten(1), first.bias)), second.weight.flatten(1), second.bias)
+        if self.training and torch.is_grad_enabled():
+            y = self._checkpointed(y.reshape(-1, y.shape[-1])).view(*y.shape[:-1], -1)  # [B, Z, Y, X, classes]
+        else:
+            y = self._mlp(y)
         return y.permute(0, 4, 1, 2, 3)  # [B, classes, Z, Y, X]
+
+    def _mlp(self, x: torch.Tensor) -> torch.Tensor:
+        """[..., C] → [..., classes]."""
+        first, act, second = self.mlp
+        return F.linear(act(F.linear(x, first.weight.flatten(1), first.bias)), second.weight.flatten(1), second.bias)
+
+    def _checkpointed(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, C] → [N, classes], TRAIN_CHUNK voxels at a time, each chunk's hidden layer recomputed in
+        the backward instead of kept: the [N, hidden] activations (134 MB each for 4 UAVs) are never held
+        whole, and the head trains in about half the time (docs/RESULTS.md, "A training step 0.83× as long")."""
+        return torch.cat([checkpoint(self._mlp, part, use_reentrant=False) for part in x.split(TRAIN_CHUNK)])

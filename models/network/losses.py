@@ -56,26 +56,28 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, g
 
 
 def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
-    """Gradient [P] of the Lovász extension of the Jaccard loss at ground truth sorted by descending
-    error (gt_sorted float 0/1 [P]): the Jaccard loss of each prefix minus that of the one before."""
-    gts = gt_sorted.sum()
-    intersection = gts - gt_sorted.cumsum(0)
-    union = gts + (1.0 - gt_sorted).cumsum(0)
+    """Gradient [..., P] of the Lovász extension of the Jaccard loss at ground truth sorted by descending
+    error along the last axis (gt_sorted float 0/1 [..., P]): the Jaccard loss of each prefix minus
+    that of the one before."""
+    gts = gt_sorted.sum(-1, keepdim=True)
+    intersection = gts - gt_sorted.cumsum(-1)
+    union = gts + (1.0 - gt_sorted).cumsum(-1)
     jaccard = 1.0 - intersection / union
-    return torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+    return torch.cat([jaccard[..., :1], jaccard[..., 1:] - jaccard[..., :-1]], -1)
 
 
 def lovasz_softmax(probs: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Lovász-softmax (Berman et al., CVPR 2018) over the classes present in `target`: probs
     [P, classes] (softmax), target [P] long. Per class, the Lovász extension of 1 − IoU at the
-    errors |[target = c] − p_c|; for hard (0/1) probabilities it is exactly the mean of 1 − IoU."""
-    losses = []
-    for c in torch.unique(target).tolist():
-        fg = (target == c).to(probs.dtype)
-        errors = (fg - probs[:, c]).abs()
-        errors_sorted, order = errors.sort(descending=True)
-        losses.append(errors_sorted @ lovasz_grad(fg[order]))
-    return torch.stack(losses).mean() if losses else probs.sum() * 0.0
+    errors |[target = c] − p_c|; for hard (0/1) probabilities it is exactly the mean of 1 − IoU.
+    The classes are sorted in one call ([classes present, P]), which spreads them over the threads."""
+    present = torch.unique(target)  # [C']
+    if present.numel() == 0:
+        return probs.sum() * 0.0
+    fg = (target[None] == present[:, None]).to(probs.dtype)  # [C', P]
+    errors = (fg - probs.t()[present]).abs()
+    errors_sorted, order = errors.sort(-1, descending=True)
+    return (errors_sorted * lovasz_grad(fg.gather(1, order))).sum(-1).mean()
 
 
 def _affinity_terms(p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -60,6 +60,28 @@ def test_lovasz_softmax_of_hard_predictions_is_one_minus_the_mean_iou_of_the_pre
     assert float(lovasz_softmax(torch.nn.functional.one_hot(target, 4).float(), target)) == 0.0
 
 
+def test_lovasz_sorts_the_classes_in_one_call_to_each_class_s_own_loss_and_gradient():
+    from mcop_edge.models.network.losses import lovasz_grad, lovasz_softmax
+
+    gt = torch.tensor([[1.0, 0.0, 1.0], [0.0, 1.0, 0.0]])  # rows: the last axis is sorted, as one at a time
+    assert torch.equal(lovasz_grad(gt), torch.stack([lovasz_grad(gt[0]), lovasz_grad(gt[1])]))
+    g = torch.Generator().manual_seed(1)
+    logits = torch.randn(500, 5, generator=g, requires_grad=True)
+    target = torch.randint(0, 5, (500,), generator=g)
+    target[target == 2] = 4  # class 2 absent: not averaged
+    lovasz_softmax(logits.softmax(1), target).backward()
+    batched = logits.grad.clone()
+    logits.grad = None
+    probs = logits.softmax(1)
+    per_class = []
+    for c in (0, 1, 3, 4):  # one class at a time, the definition
+        fg = (target == c).float()
+        errors, order = (fg - probs[:, c]).abs().sort(descending=True)
+        per_class.append(errors @ lovasz_grad(fg[order]))
+    torch.stack(per_class).mean().backward()
+    torch.testing.assert_close(batched, logits.grad, rtol=1e-5, atol=1e-7)
+
+
 def test_scene_class_affinity_by_hand():
     from math import log
 

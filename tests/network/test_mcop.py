@@ -137,6 +137,30 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
     assert loss()["loss"] < first["loss"]
 
 
+@pytest.mark.parametrize("activation", ["softplus", "relu", "silu"])
+def test_the_head_trains_in_checkpointed_chunks_to_the_function_and_gradients_of_the_whole(activation):
+    from mcop_edge.models.network.cafi import TRAIN_CHUNK, OccupancyHead
+
+    torch.manual_seed(0)
+    head = OccupancyHead(8, 7, 32, activation)
+    x = torch.randn(2, 8, 4, 16, 33, requires_grad=True)  # 4,224 voxels: two chunks, the second partial
+    assert TRAIN_CHUNK < x[0, 0].numel() * 2 < 2 * TRAIN_CHUNK
+    grad_out = torch.randn(2, 7, 4, 16, 33)
+    results = []
+    for training in (True, False):  # training: chunks with their hidden layer recomputed; eval: one pass
+        head.train(training)
+        x.grad = None
+        head.zero_grad()
+        y = head(x)
+        (y * grad_out).sum().backward()
+        results.append((y.detach(), [x.grad] + [p.grad for p in head.parameters()]))
+    (chunked, chunked_grads), (whole, whole_grads) = results
+    assert chunked.shape == (2, 7, 4, 16, 33)
+    torch.testing.assert_close(chunked, whole, rtol=0, atol=1e-6)
+    for a, b in zip(chunked_grads, whole_grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_checkpoint_round_trip_and_errors(tmp_path):
     model = MCOP(micro(compress="conv"))
     save_checkpoint(tmp_path / "m.pt", model, step=3)
