@@ -103,11 +103,8 @@ class OccupancyHead(nn.Module):
         # the 1 × 1 × 1 convolutions as matrix products over channels-last voxels: the same function
         # of the same weights, ~2× faster to train on CPU than Conv3d, whose batch-1 backward is slow
         y = x.permute(0, 2, 3, 4, 1)  # [B, Z, Y, X, C] (positive axes: the ONNX exporter writes them as given)
-        if self.training and torch.is_grad_enabled():
-            y = self._checkpointed(y.reshape(-1, y.shape[-1])).view(*y.shape[:-1], -1)  # [B, Z, Y, X, classes]
-        else:
-            y = self._mlp(y)
-        return y.permute(0, 4, 1, 2, 3)  # [B, classes, Z, Y, X]
+        mlp = self._checkpointed if self.training and torch.is_grad_enabled() else self._mlp
+        return mlp(y).permute(0, 4, 1, 2, 3)  # [B, classes, Z, Y, X]
 
     def _mlp(self, x: torch.Tensor) -> torch.Tensor:
         """[..., C] → [..., classes]."""
@@ -115,7 +112,9 @@ class OccupancyHead(nn.Module):
         return F.linear(act(F.linear(x, first.weight.flatten(1), first.bias)), second.weight.flatten(1), second.bias)
 
     def _checkpointed(self, x: torch.Tensor) -> torch.Tensor:
-        """[N, C] → [N, classes], TRAIN_CHUNK voxels at a time, each chunk's hidden layer recomputed in
-        the backward instead of kept: the [N, hidden] activations (134 MB each for 4 UAVs) are never held
-        whole, and the head trains in about half the time (docs/RESULTS.md, "A training step 0.83× as long")."""
-        return torch.cat([checkpoint(self._mlp, part, use_reentrant=False) for part in x.split(TRAIN_CHUNK)])
+        """`_mlp` on TRAIN_CHUNK voxels at a time, each chunk's hidden layer recomputed in the backward
+        instead of kept: the [voxels, hidden] activations (134 MB each for 4 UAVs) are never held whole,
+        and the head trains in about half the time (docs/RESULTS.md, "A training step 0.83× as long")."""
+        voxels = x.reshape(-1, x.shape[-1])  # [N, C]
+        out = torch.cat([checkpoint(self._mlp, part, use_reentrant=False) for part in voxels.split(TRAIN_CHUNK)])
+        return out.view(*x.shape[:-1], -1)  # [..., classes]
