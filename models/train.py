@@ -46,6 +46,7 @@ class TrainConfig:
     depth_oracle: bool = False  # with depth_bins: the labels' first-hit depth gates the attention (a diagnostic)
     depth_prior: bool = False  # with depth_bins: the depth head reads the ground plane's depth (network/depth.py)
     ground_gate: bool = False  # with the depth gate and image_classes: the gate takes the plane on ground pixels
+    depth_space: str = "camera"  # with depth_bins: the bins' camera z, or "height" of the surface (network/config.py)
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
@@ -144,7 +145,7 @@ def build_model(cfg: TrainConfig) -> MCOP:
     net = network_config(cfg.preset, compress=cfg.compress, dmpg=DMPGConfig(threshold=cfg.threshold, mode=cfg.select),
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
                          depth_attention=cfg.depth_attention, depth_prior=cfg.depth_prior,
-                         ground_gate=cfg.ground_gate, image_classes=cfg.image_classes,
+                         ground_gate=cfg.ground_gate, depth_space=cfg.depth_space, image_classes=cfg.image_classes,
                          ray_depth=cfg.ray_depth, line_of_sight=cfg.line_of_sight, **overrides)
     return MCOP(net)
 
@@ -224,9 +225,12 @@ def train_step(net: torch.nn.Module, batch: dict, collab: bool, loss_cfg: LossCo
                   known)
     out = {k: v.float() if v.is_floating_point() else v for k, v in out.items()}
     supervision = batch["mask_swarm"] if collab else batch["mask_camera"]
-    downsample = getattr(net, "module", net).cfg.query_downsample
-    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], batch["mask_swarm"], downsample,
-                     loss_cfg, batch.get("depth"), getattr(net, "module", net).cfg.depth_max, batch.get("image_class"))
+    model = getattr(net, "module", net)
+    depth = batch.get("depth")
+    if depth is not None:  # [B, K, N, h, w] in what the depth head's bins measure
+        depth = model.depth_target(depth.flatten(0, 2), batch["ego_to_pixel"].flatten(0, 2)).view_as(depth)
+    return mcop_loss(out, batch["semantics"], supervision, batch["mask_camera"], batch["mask_swarm"],
+                     model.cfg.query_downsample, loss_cfg, depth, model.cfg.depth_range, batch.get("image_class"))
 
 
 def cosine(steps: int):

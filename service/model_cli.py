@@ -121,6 +121,10 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
                    help="with --depth-bins and --image-classes on: on, the depth gate takes the ground plane's depth "
                         "on the pixels the image class head calls ground, road or nothing (docs/MODEL.md, "
                         "\"Depth\"); off (default)")
+    p.add_argument("--depth-space", choices=["camera", "height"], default="camera",
+                   help="with --depth-bins: what the depth head's bins measure: camera (default), camera z over "
+                        "[0, 120) m; height, the height above the ground of the surface each pixel sees, over the "
+                        "grid's height (use --depth-bins 16, the labels' levels; docs/MODEL.md, \"Depth\")")
     p.add_argument("--ray-depth", type=_on_off, default=False, metavar="on|off",
                    help="on: the image attention mixes what each camera's anchors sample with their depth along "
                         "its rays (docs/MODEL.md, \"Depth\"); off (default)")
@@ -190,13 +194,20 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.ground_gate and not (args.depth_bins and args.depth_attention and args.image_classes):
         raise CliError("--ground-gate on mixes the ground plane into the depth gate where the image class head sees "
                        "ground: pass --depth-bins N and --image-classes on with it (and not --depth-attention off)")
+    if args.depth_space == "height" and not args.depth_bins:
+        raise CliError("--depth-space height bins the depth head by height: pass --depth-bins N with it (16, the "
+                       "labels' levels)")
+    if args.depth_space == "height" and (args.depth_prior or args.ground_gate):
+        raise CliError("--depth-space height does not take --depth-prior or --ground-gate: the ground plane's "
+                       "depth is in camera z")
     tr = need_extra("mcop_edge.models.train", "train")
     from mcop_edge.models.data.reader import DatasetError
 
     cfg = tr.TrainConfig(data=args.data, out=args.out, preset=args.preset, collab=args.collab, compress=args.compress,
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,
-                         depth_prior=args.depth_prior, ground_gate=args.ground_gate, ray_depth=args.ray_depth,
+                         depth_prior=args.depth_prior, ground_gate=args.ground_gate, depth_space=args.depth_space,
+                         ray_depth=args.ray_depth,
                          line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
                          head_activation=args.head_activation, query_downsample=args.query_downsample,

@@ -11,6 +11,8 @@ from .backbone import FIRST_STRIDES
 from .cafi import HEAD_ACTIVATIONS
 from .dmpg import DMPGConfig
 
+DEPTH_SPACES = ("camera", "height")  # what the depth head's bins measure (MCOPConfig.depth_space)
+
 
 @dataclass(frozen=True)
 class MCOPConfig:
@@ -46,6 +48,12 @@ class MCOPConfig:
     # nothing, and the head's own depth elsewhere (needs image_classes and depth_attention)
     depth_prior: bool = False
     ground_gate: bool = False
+    # with depth_bins, what the depth head's bins measure: "camera", camera z over [0, depth_max) m;
+    # "height", the height of the surface each pixel sees above the grid's floor, over the output grid's
+    # height (depth_bins = Z: the labels' own levels). An anchor's height is known without the camera's
+    # pose, and the ground is at height 0 in every image (depth.py, `first_hit_height`); depth_max still
+    # bounds the ray march of the targets
+    depth_space: str = "camera"
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the stride-8 map for the decoder (line_of_sight.py)
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
@@ -78,6 +86,11 @@ class MCOPConfig:
         if self.ground_gate and not (self.depth_gate and self.image_classes):
             raise ValueError("ground_gate mixes the ground plane into the depth gate where the image class head "
                              "sees ground: it needs depth_bins > 0, depth_attention and image_classes")
+        if self.depth_space not in DEPTH_SPACES:
+            raise ValueError(f"unknown depth_space {self.depth_space!r}; choose one of {DEPTH_SPACES}")
+        if self.depth_space == "height" and (not self.depth_bins or self.depth_prior or self.ground_gate):
+            raise ValueError("depth_space 'height' bins the depth head by height: it needs depth_bins > 0, and the "
+                             "ground plane's camera depth (depth_prior, ground_gate) is not in its bins")
         if self.head_activation not in HEAD_ACTIVATIONS:
             raise ValueError(f"unknown head_activation {self.head_activation!r}; "
                              f"choose one of {sorted(HEAD_ACTIVATIONS)}")
@@ -104,6 +117,11 @@ class MCOPConfig:
     def depth_gate(self) -> bool:
         """True when the depth head gates the image attention (depth.py), so that a known depth can stand in."""
         return self.depth_bins > 0 and self.depth_attention
+
+    @property
+    def depth_range(self) -> float:
+        """Metres that the depth head's bins cover, from 0: depth_max of camera z, or the output grid's height."""
+        return self.output_grid.extent[2] if self.depth_space == "height" else self.depth_max
 
     @property
     def stride8_level(self) -> int:

@@ -189,6 +189,23 @@ class RayDepthMix(nn.Module):
         return sampled + self.out(mixed)
 
 
+def first_hit_height(depth: torch.Tensor, ego_to_pixel: torch.Tensor, stride: int) -> torch.Tensor:
+    """Ego z [M, h, w] in m (the grid's floor is z = 0, EgoGrid) of the points at camera z-depth
+    depth [M, h, w] (inf: nothing hit, kept inf) on the rays through the centres of a stride-`stride`
+    map's cells (`image_targets.cell_centres`), for cameras ego_to_pixel [M, 4, 4]: of the first
+    hits, the height of the surface each cell sees, the depth head's target with
+    `MCOPConfig.depth_space` "height". The ego point is inv(ego_to_pixel) · (u·d, v·d, d, 1)."""
+    M, h, w = depth.shape
+    u, v = cell_centres((h, w), stride)  # [h·w] each, row-major
+    uv1 = torch.tensor(np.stack([u, v, np.ones_like(u)]), dtype=torch.float64, device=depth.device)  # [3, h·w]
+    inv = torch.linalg.inv(ego_to_pixel.double())  # [M, 4, 4]
+    ray = inv[:, 2, :3] @ uv1  # [M, h·w]: ego z per metre of camera z
+    hit = torch.isfinite(depth)
+    d = torch.where(hit, depth, torch.zeros_like(depth)).double().view(M, -1)  # [M, h·w]
+    z = (d * ray + inv[:, 2, 3:]).view(M, h, w).to(depth.dtype)
+    return torch.where(hit, z, torch.full_like(z, float("inf")))
+
+
 def depth_bin_target(depth: torch.Tensor, bins: int, depth_max: float) -> torch.Tensor:
     """Class [...] long of camera z-depths [...] m: the bin floor(d / Δ), and `bins` ("nothing in the
     grid") where d is inf or ≥ depth_max."""

@@ -13,7 +13,7 @@ from .aar import AAR
 from .backbone import FIRST_LEVEL_STRIDE, FPN, ResNet
 from .cafi import CAFI, OccupancyHead, aggregate
 from .config import MCOPConfig
-from .depth import DepthHead, depth_prior, ground_mixed_logits, ground_plane_depth, known_depth_logits
+from .depth import DepthHead, depth_prior, first_hit_height, ground_mixed_logits, ground_plane_depth, known_depth_logits
 from .dmpg import DMPG
 from .image_aux import ImageClassHead
 from .line_of_sight import LineOfSight
@@ -68,7 +68,8 @@ class MCOP(nn.Module):
         fine = feats[self.cfg.stride8_level]  # the stride-8 map [B·N, C, H/8, W/8] of the image heads
         depth, image_classes, gate = self._image_heads(fine, ego_to_pixel, known_depth)
         sharpness = 1.0 if gate is None else self.depth.sharpness
-        occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_max, sharpness)
+        occ = self.safe(feats, ego_to_pixel.float(), (W, H), gate, self.cfg.depth_range, sharpness,
+                        self.cfg.depth_space == "height")
         bev, occ_logits = self.aar(occ)
         out = {"occ_feat": occ, "bev_feat": bev, "occupancy_logits": occ_logits}
         if self.los is not None:
@@ -98,9 +99,16 @@ class MCOP(nn.Module):
             if not self.cfg.depth_gate:
                 raise ValueError("known_depth gates the depth-aware attention: the model needs depth_bins > 0 "
                                  "and depth_attention")
-            gate = known_depth_logits(known_depth.flatten(0, 1).to(depth.dtype), self.cfg.depth_bins,
-                                      self.cfg.depth_max)  # [B·N, bins + 1, h0, w0]
+            known = self.depth_target(known_depth.flatten(0, 1).to(depth.dtype), ego_to_pixel.flatten(0, 1))
+            gate = known_depth_logits(known, self.cfg.depth_bins, self.cfg.depth_range)  # [B·N, bins + 1, h0, w0]
         return depth, image_classes, gate
+
+    def depth_target(self, depth: torch.Tensor, ego_to_pixel: torch.Tensor) -> torch.Tensor:
+        """What the depth head predicts, from the labels' first-hit camera z [M, h0, w0] (inf: none) of cameras
+        ego_to_pixel [M, 4, 4]: that depth, or with depth_space "height" the hit's height (`first_hit_height`)."""
+        if self.cfg.depth_space == "height":
+            return first_hit_height(depth, ego_to_pixel, FIRST_LEVEL_STRIDE)
+        return depth
 
     def mask(self, bev_feat: torch.Tensor, altitude: torch.Tensor) -> dict[str, torch.Tensor]:
         """bev_feat [B, C_bev, Y', X'], altitude [B] m → quality, support, request [B, Y', X']."""

@@ -19,11 +19,13 @@ from mcop_edge.models.network.depth import (
     depth_bin_target,
     depth_loss,
     depth_prior,
+    first_hit_height,
     ground_mixed_logits,
     ground_plane_depth,
     known_depth_logits,
 )
 from mcop_edge.models.network.mcop import MCOP
+from mcop_edge.models.network.safe import project_anchors
 from mcop_edge.runtime import geometry as G
 from mcop_edge.runtime.classes import BUILDING, FREE, GROUND
 from mcop_edge.runtime.grid import EgoGrid
@@ -382,9 +384,10 @@ def test_a_training_batch_carries_the_targets_and_the_losses_reach_both_heads(ti
             train_step(model, partial, True, LossConfig())
 
 
-def _depth_model(cameras: int = 1, image_classes: bool = False) -> MCOP:
+def _depth_model(cameras: int = 1, image_classes: bool = False, depth_space: str = "camera") -> MCOP:
     torch.manual_seed(0)
-    model = MCOP(network_config("tiny", depth_bins=16, num_cameras=cameras, image_classes=image_classes)).eval()
+    model = MCOP(network_config("tiny", depth_bins=16, num_cameras=cameras, image_classes=image_classes,
+                                depth_space=depth_space)).eval()
     for m in model.modules():  # non-trivial offsets, attention and a depth distribution far from uniform
         if isinstance(m, torch.nn.Linear):
             torch.nn.init.normal_(m.weight, std=0.2)
@@ -519,3 +522,97 @@ def test_runtime_form_of_a_ray_depth_model_equals_the_reference(cameras):
 
 def test_exported_encoder_of_a_ray_depth_model_runs_in_onnxruntime(tmp_path):
     assert _exported_encoder_error(_ray_model(), tmp_path / "encoder.onnx") < 1e-4
+
+
+def test_first_hit_height_by_hand():
+    """Straight down from 21 m, 20 m of camera z reach the ground's top at 1 m; a level camera 2 m up sees a
+    point d m away on its bottom row (2 pixels below the centre) at 2 − 2·d / f; no hit stays inf."""
+    K = G.intrinsics(8, 8, math.radians(30.0))
+
+    def height(pitch_deg, xyz, depth):
+        cam = G.rigid(G.camera_mount(0.0, math.radians(pitch_deg)), np.array(xyz, float))
+        e2p = torch.tensor(G.ego_to_pixel(K, G.invert_rigid(cam)), dtype=torch.float32)[None]
+        return first_hit_height(torch.tensor(depth, dtype=torch.float32)[None], e2p, 4)[0]
+
+    assert height(90, [3, -2, 21], [[20.0, 20.0], [20.0, 20.0]]).flatten().tolist() == pytest.approx([1.0] * 4,
+                                                                                                     abs=1e-4)
+    f = 4.0 / math.tan(math.radians(15.0))
+    got = height(0, [0, 0, 2], [[5.0, math.inf], [10.0, 7.0]])
+    assert got[0, 0] == pytest.approx(2.0 + 2.0 * 5.0 / f, abs=1e-4)  # the top row, 2 pixels above the centre
+    assert math.isinf(got[0, 1])
+    assert got[1].tolist() == pytest.approx([2.0 - 2.0 * 10.0 / f, 2.0 - 2.0 * 7.0 / f], abs=1e-4)
+
+
+def test_height_targets_of_a_generated_scene_are_the_levels_of_the_first_hit_voxels(tiny_bench):
+    """With depth_space "height" the depth head learns the level of the surface each cell sees: the z index of
+    its first-hit voxel (found here by solving the projection, not by the inverse `first_hit_height` takes),
+    0 on ground and road, "nothing" where the ray leaves the grid; the loss of `train_step` is taken on them."""
+    from mcop_edge.models.data.source import ModelInput
+    from mcop_edge.models.network.losses import LossConfig
+    from mcop_edge.models.train import SwarmTorchDataset, train_step
+
+    model = MCOP(network_config("tiny", depth_bins=16, depth_space="height"))
+    assert model.cfg.depth_range == pytest.approx(25.6)
+    data = SwarmTorchDataset(tiny_bench["out"], "train", None, 0, ModelInput.of(model.cfg), model.cfg.depth_max)
+    item = data[0]
+    e2p, depth, cls = item["ego_to_pixel"], item["depth"], item["image_class"]  # [K, N, ...]
+    level = depth_bin_target(model.depth_target(depth.flatten(0, 1), e2p.flatten(0, 1)), 16, 25.6).view_as(depth)
+    f = SynthDataset(tiny_bench["out"], split="train")[0]
+    u, v = cell_centres(tuple(depth.shape[-2:]), FIRST_LEVEL_STRIDE)
+    for k in range(f.num_uavs):
+        z = depth[k, 0].numpy().reshape(-1).astype(np.float64)
+        rows = np.isfinite(z)
+        rhs = np.stack([u * z, v * z, z, np.ones_like(z)])[:, rows]
+        pts = np.linalg.solve(e2p[k, 0].double().numpy(), rhs)[:3].T  # ego [R, 3]
+        idx = np.floor((pts - f.grid.lower) / np.asarray(f.grid.voxel_size)).astype(int)
+        assert (level[k, 0].reshape(-1)[rows].numpy() == idx[:, 2]).mean() > 0.995  # a hit on a level's face
+        assert (level[k, 0].reshape(-1)[~rows] == 16).all()
+    ground = (cls == GROUND) | (cls == 5)  # ground and road lie in the lowest level
+    assert ground.any() and (level[ground] == 0).all() and (level[cls == BUILDING] > 0).float().mean() > 0.9
+    batch = {k: v[None] for k, v in item.items()}
+    losses = train_step(model, batch, True, LossConfig())
+    with torch.no_grad():
+        logits = model(batch["images"], batch["ego_to_pixel"], batch["world_from_ego"], batch["altitude"],
+                       True)["depth_logits"]
+    heights = model.depth_target(depth.flatten(0, 1), e2p.flatten(0, 1))  # [K·N, h, w] m
+    assert float(losses["depth"]) == pytest.approx(float(depth_loss(logits.flatten(0, 2), heights, 25.6)), rel=1e-5)
+
+
+def test_the_height_gate_of_an_anchor_does_not_depend_on_the_camera():
+    """With gate_heights, SAFE's gate compares each anchor's own ego z with the bins: under the same depth
+    logits two cameras at other heights and pitches weigh an anchor alike, as the ground is at height 0 in
+    every image. In camera z they do not."""
+    model = _depth_model(depth_space="height")
+    logits = torch.randn(1, 17, 16, 32) * 3.0
+    uv = torch.rand(1, 1, *model.safe.anchors.shape[:2], 2)  # the same pixels in both cameras
+    _, _, d_low = project_anchors(model.safe.anchors, _rig(1), (256, 128))  # the anchors' camera z
+    cam = G.rigid(G.camera_mount(0.3, math.radians(35.0)), np.array([5.0, -3.0, 80.0]))
+    other = torch.tensor(G.ego_to_pixel(G.intrinsics(256, 128, math.radians(80.0)), G.invert_rigid(cam)),
+                         dtype=torch.float32)[None, None]
+    _, _, d_high = project_anchors(model.safe.anchors, other, (256, 128))
+    weights = [model.safe.anchor_weights(uv, d, logits, 25.6, 1.0, heights) for heights in (True, False)
+               for d in (d_low, d_high)]
+    assert torch.equal(weights[0], weights[1])
+    assert float((weights[2] - weights[3]).abs().max()) > 0.1
+    z = model.safe.anchors[..., 2].expand_as(d_low)  # the ego z of each anchor: the gate of height bins
+    assert torch.equal(weights[0], anchor_depth_weight(logits, uv, z, 25.6, 1.0))
+
+
+def test_a_height_gate_model_runs_as_its_runtime_form_and_in_onnxruntime(tmp_path):
+    model = _depth_model(depth_space="height")
+    images = torch.randint(0, 256, (1, 1, 128, 256, 3), dtype=torch.uint8)
+    assert _runtime_form_error(model, images, _rig(1)) < 1e-5
+    assert _exported_encoder_error(model, tmp_path / "encoder.onnx") < 1e-4
+    camera = _depth_model()
+    with torch.no_grad():
+        a, b = model.encode(images, _rig(1))["occ_feat"], camera.encode(images, _rig(1))["occ_feat"]
+    assert float((a - b).abs().max()) > 1e-2  # the same weights: the bins' meaning changes the features
+
+
+def test_height_bins_need_a_depth_head_and_do_not_take_the_ground_plane():
+    with pytest.raises(ValueError, match="needs depth_bins > 0"):
+        network_config("tiny", depth_space="height")
+    with pytest.raises(ValueError, match="is not in its bins"):
+        network_config("tiny", depth_bins=16, depth_space="height", depth_prior=True)
+    with pytest.raises(ValueError, match="unknown depth_space"):
+        network_config("tiny", depth_bins=16, depth_space="disparity")

@@ -181,6 +181,26 @@ def test_train_with_the_ground_plane_prior(tiny_bench, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_train_with_the_depth_head_binned_by_height(tiny_bench, tmp_path):
+    """--depth-space height: the depth head's bins are the surface's height (what it changes: test_depth.py);
+    it needs --depth-bins, does not take the ground plane, and a resumed run cannot change it."""
+    out = tmp_path / "height"
+    r = train_steps(tiny_bench, out, 1, "--depth-bins", "16", "--depth-space", "height")
+    assert r.returncode == 0, r.stderr
+    model, _ = load_model(out / "model.pt")
+    assert model.cfg.depth_space == "height" and model.cfg.depth_range == 25.6
+    r = train_steps(tiny_bench, out, 2, "--depth-bins", "16", "--resume")
+    assert r.returncode == 2 and "depth_space" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-space", "height")
+    assert r.returncode == 2 and "pass --depth-bins N with it" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-space", "height",
+            "--depth-bins", "16", "--depth-prior", "on")
+    assert r.returncode == 2 and "does not take --depth-prior or --ground-gate" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--depth-space", "disparity")
+    assert r.returncode == 2 and "--depth-space" in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def test_train_and_eval_with_the_depth_oracle(tiny_bench, tmp_path):
     """--depth-oracle on: the labels' first-hit depth gates the attention in training and in eval; both refuse
     it without the depth gate, and resume refuses a change."""
