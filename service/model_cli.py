@@ -121,6 +121,7 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
                    help="with --depth-bins and --image-classes on: on, the depth gate takes the ground plane's depth "
                         "on the pixels the image class head calls ground, road or nothing (docs/MODEL.md, "
                         "\"Depth\"); off (default)")
+    # the choices repeat network/config.py's DEPTH_SPACES: the CLI must not import torch
     p.add_argument("--depth-space", choices=["camera", "height"], default="camera",
                    help="with --depth-bins: what the depth head's bins measure: camera (default), camera z over "
                         "[0, 120) m; height, the height above the ground of the surface each pixel sees, over the "
@@ -207,8 +208,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                          aar_straight_through=args.aar_straight_through, depth_bins=args.depth_bins, amp=args.amp,
                          depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,
                          depth_prior=args.depth_prior, ground_gate=args.ground_gate, depth_space=args.depth_space,
-                         ray_depth=args.ray_depth,
-                         line_of_sight=args.line_of_sight,
+                         ray_depth=args.ray_depth, line_of_sight=args.line_of_sight,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
                          head_activation=args.head_activation, query_downsample=args.query_downsample,
                          image_size=args.image_size, lovasz=args.lovasz,
