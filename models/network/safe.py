@@ -215,16 +215,16 @@ class SAFE(nn.Module):
         self.layers = nn.ModuleList(SAFELayer(cfg) for _ in range(cfg.layers))
 
     def forward(self, feats: list[torch.Tensor], ego_to_pixel: torch.Tensor, image_size: tuple[int, int],
-                depth_logits: torch.Tensor | None = None, depth_max: float = 0.0,
+                depth_logits: torch.Tensor | None = None, depth_range: float = 0.0,
                 depth_sharpness: torch.Tensor | float = 1.0, gate_heights: bool = False) -> torch.Tensor:
         """feats: per level [B·N, C, h, w]; ego_to_pixel [B, N, 4, 4] for images of `image_size` (W, H);
         depth_logits [B·N, bins + 1, h0, w0] of the first level's pixels for depth-aware attention (depth.py),
-        their bins over [0, depth_max) of camera z, or with `gate_heights` of height above the grid's floor,
+        their bins over [0, depth_range) m of camera z, or with `gate_heights` of height above the grid's floor,
         which each anchor then compares with its own ego z (the same for every camera)."""
         X, Y, Z = self.cfg.query_grid.shape
         B = ego_to_pixel.shape[0]
         uv, valid, depth = project_anchors(self.anchors, ego_to_pixel, image_size)
-        weight = None if depth_logits is None else self.anchor_weights(uv, depth, depth_logits, depth_max,
+        weight = None if depth_logits is None else self.anchor_weights(uv, depth, depth_logits, depth_range,
                                                                        depth_sharpness, gate_heights)
         scale = level_scale(image_size, [tuple(f.shape[-2:]) for f in feats], self.cfg.first_stride).to(uv.device)
         query = self.queries[None].expand(B, -1, -1)
@@ -233,9 +233,9 @@ class SAFE(nn.Module):
         return query.transpose(1, 2).reshape(B, -1, Z, Y, X)  # F_occ [B, C, Z', Y', X']
 
     def anchor_weights(self, anchors_uv: torch.Tensor, anchors_depth: torch.Tensor, depth_logits: torch.Tensor,
-                       depth_max: float, sharpness: torch.Tensor | float, gate_heights: bool) -> torch.Tensor:
+                       depth_range: float, sharpness: torch.Tensor | float, gate_heights: bool) -> torch.Tensor:
         """The depth gate [B, N, Q, A] of the anchors seen at anchors_uv [B, N, Q, A, 2] with camera z
         anchors_depth [B, N, Q, A] (`project_anchors`): `depth.anchor_depth_weight` of their camera z, or with
         `gate_heights` of their ego z, which is the same in every camera and on every UAV's pose."""
         own = self.anchors[..., 2].expand_as(anchors_depth) if gate_heights else anchors_depth  # [B, N, Q, A] m
-        return anchor_depth_weight(depth_logits, anchors_uv, own, depth_max, sharpness)
+        return anchor_depth_weight(depth_logits, anchors_uv, own, depth_range, sharpness)

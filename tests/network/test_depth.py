@@ -557,14 +557,14 @@ def test_height_targets_of_a_generated_scene_are_the_levels_of_the_first_hit_vox
     item = data[0]
     e2p, depth, cls = item["ego_to_pixel"], item["depth"], item["image_class"]  # [K, N, ...]
     level = depth_bin_target(model.depth_target(depth.flatten(0, 1), e2p.flatten(0, 1)), 16, 25.6).view_as(depth)
-    f = SynthDataset(tiny_bench["out"], split="train")[0]
+    grid = model.cfg.output_grid  # the labels' grid: the loader fits the frames to the model
     u, v = cell_centres(tuple(depth.shape[-2:]), FIRST_LEVEL_STRIDE)
-    for k in range(f.num_uavs):
+    for k in range(depth.shape[0]):
         z = depth[k, 0].numpy().reshape(-1).astype(np.float64)
         rows = np.isfinite(z)
         rhs = np.stack([u * z, v * z, z, np.ones_like(z)])[:, rows]
         pts = np.linalg.solve(e2p[k, 0].double().numpy(), rhs)[:3].T  # ego [R, 3]
-        idx = np.floor((pts - f.grid.lower) / np.asarray(f.grid.voxel_size)).astype(int)
+        idx = np.floor((pts - grid.lower) / np.asarray(grid.voxel_size)).astype(int)
         assert (level[k, 0].reshape(-1)[rows].numpy() == idx[:, 2]).mean() > 0.995  # a hit on a level's face
         assert (level[k, 0].reshape(-1)[~rows] == 16).all()
     ground = (cls == GROUND) | (cls == 5)  # ground and road lie in the lowest level
