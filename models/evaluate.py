@@ -20,6 +20,7 @@ from .data.source import ModelInput, open_dataset
 from .error_structure import ErrorStructure, camera_centres
 from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.mcop import MCOP, labels_xyz
+from .swarm_regions import RegionMetrics, pillar_delivery, voxel_regions
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,7 @@ class Setting:
     mode: str | None = None  # "dmpg" or "full" (default: the model's)
     budget: int | None = None  # bytes per transmission, fp16; the best-quality cells that fit (wire.py)
     errors: tuple[str, ...] = ()  # the masks to find where the errors lie in: "in_mask_camera", "in_mask_swarm"
+    regions: bool = False  # mask_swarm's metrics per region of swarm_regions.py (what the peers deliver)
 
     def __post_init__(self):  # a list read back from JSON, or the bool of an older cache, reads as a tuple
         object.__setattr__(self, "errors", tuple(self.errors or ()))
@@ -68,9 +70,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     if not keys:
         raise ValueError(f"{cfg.data} has no {cfg.split} frames")
     settings = [Setting("alone", collaborate=False, uavs=cfg.uavs, every_ego=cfg.every_ego,
-                        errors=ERROR_MASKS if cfg.errors else ()),
+                        errors=ERROR_MASKS if cfg.errors else (), regions=cfg.errors),
                 Setting("together", uavs=cfg.uavs, every_ego=cfg.every_ego, threshold=cfg.threshold,
-                        mode=cfg.select, errors=("in_mask_swarm",) if cfg.errors else ())]
+                        mode=cfg.select, errors=("in_mask_swarm",) if cfg.errors else (), regions=cfg.errors)]
     start = time.perf_counter()
     res = evaluate_settings(model, ds, keys, settings, progress, cfg.depth_oracle)
     alone, together = res["alone"], res["together"]
@@ -83,7 +85,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "pillar_coverage": together["pillar_coverage"], "cv_bytes": together["cv_bytes"],
         **({"errors_alone_in_mask_camera": alone["errors"]["in_mask_camera"],
             "errors_alone_in_mask_swarm": alone["errors"]["in_mask_swarm"],
-            "errors_collaborative_in_mask_swarm": together["errors"]["in_mask_swarm"]} if cfg.errors else {}),
+            "errors_collaborative_in_mask_swarm": together["errors"]["in_mask_swarm"],
+            "regions_alone_in_mask_swarm": alone["regions"],
+            "regions_collaborative_in_mask_swarm": together["regions"]} if cfg.errors else {}),
         "seconds": round(time.perf_counter() - start, 1),
     }
 
@@ -92,8 +96,10 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                       depth_oracle: bool = False) -> dict[str, dict]:
     """Every setting on the same frames of `ds` (fitted to the model), each frame's UAVs encoded once:
     per setting, the occupancy metrics inside mask_camera and mask_swarm, the pillar coverage and
-    the bytes of every transmission (and, where the setting asks, where the errors lie). With
-    `depth_oracle`, the labels' first-hit depth gates the attention (`encode_frame`)."""
+    the bytes of every transmission (and, where the setting asks, where the errors lie, and the
+    metrics per region of what the peers deliver: swarm_regions.py, by the first collaborating
+    setting's DMPG, so that every setting is scored in the same regions). With `depth_oracle`, the
+    labels' first-hit depth gates the attention (`encode_frame`)."""
     from tqdm import tqdm
 
     from .network.wire import WireConfig
@@ -102,12 +108,15 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     metrics = {s.name: (OccupancyMetrics(), OccupancyMetrics(), PillarCoverage(), []) for s in settings}
     depth = model.cfg.output_grid.shape[2]
     errors = {s.name: {m: ErrorStructure(depth) for m in s.errors} for s in settings}
+    regions = {s.name: RegionMetrics() for s in settings if s.regions}
+    region_dmpg = next((dmpgs[s.name] for s in settings if s.collaborate), model.dmpg)
     C, grid_cells = model.aar.out_channels, int(np.prod(model.bev_geometry.shape))
     model.eval()
     with torch.no_grad():
         for scene, frame in tqdm(keys, desc="eval", unit="frame", disable=not progress):
             f = ds.load(scene, frame)
             enc, world, altitude = encode_frame(model, f, depth_oracle)
+            delivery = {}  # per swarm (its UAVs): the ego's (requested, delivered) pillars [K, Y', X']
             for s in settings:
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
                 cam, swarm, coverage, sizes = metrics[s.name]
@@ -129,6 +138,15 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                                 labels[k], f.semantics[u], f.mask_swarm[u],
                                 camera_centres(f.cam_from_ego, f.world_from_ego, u, uavs), f.grid)
                         swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
+                        if s.regions:
+                            key = tuple(uavs)
+                            if key not in delivery:
+                                delivery[key] = pillar_delivery(region_dmpg, enc["bev_feat"][0, uavs],
+                                                                altitude[0, uavs], world[0, uavs])
+                            requested, delivered = delivery[key]
+                            where = voxel_regions(f.mask_camera[u], f.mask_swarm[u], requested[k], delivered[k],
+                                                  model.cfg.query_downsample)
+                            regions[s.name].update(labels[k], f.semantics[u], where)
                         received = cells[k * (K - 1):(k + 1) * (K - 1)]  # [K-1, Y', X'] what its peers sent it
                         coverage.update(pillar_classes(f.semantics[u], model.cfg.query_downsample),
                                         out["support"][0, k].numpy(),
@@ -148,6 +166,8 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}
         if s.errors:
             results[s.name]["errors"] = {m: e.summary() for m, e in errors[s.name].items()}
+        if s.regions:
+            results[s.name]["regions"] = regions[s.name].summary()
     return results
 
 

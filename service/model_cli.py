@@ -312,6 +312,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for key in ("errors_alone_in_mask_camera", "errors_alone_in_mask_swarm", "errors_collaborative_in_mask_swarm"):
             _print_errors(key.removeprefix("errors_").replace("_in_", " in ").replace("collaborative", "with peers"),
                           r[key])
+        _print_regions(r["regions_alone_in_mask_swarm"], r["regions_collaborative_in_mask_swarm"])
     cv = r["cv_bytes"]
     print(f"CV per transmission: mean {cv['mean'] / 1024:.2f} KiB ({cv['mean_MB']:.5f} MB), p95 {cv['p95'] / 1024:.2f} "
           f"KiB; full grid {cv['full_grid_bytes'] / 1024:.2f} KiB")
@@ -327,6 +328,20 @@ def _print_errors(where: str, errors: dict) -> None:
         shares = [e[k] for k in ("within_1", "within_3", "within_7", "in_front_on_ray")]
         cells = "  ".join("   n/a" if v is None else f"{100 * v:5.1f}%" for v in shares)
         print(f"  {name:11s} {e['false_positives']:>9d}  {cells}")
+
+
+def _print_regions(alone: dict, together: dict) -> None:
+    def pct(v):
+        return "  n/a" if v is None else f"{100 * v:5.1f}"
+
+    print("inside mask_swarm by region (docs/MODEL.md, \"Where the errors lie\"): building's and vehicle's share "
+          "of their true voxels, then mIoU / building IoU / vehicle IoU alone → with peers")
+    for name in alone:
+        share, a, t = alone[name]["share_of_true"], alone[name], together[name]
+        print(f"  {name:17s} {pct(share['building'])}% {pct(share['vehicle'])}%   "
+              + "   ".join(f"{pct(x)} → {pct(y)}" for x, y in ((a["miou"], t["miou"]),
+                                                               (a["iou"]["building"], t["iou"]["building"]),
+                                                               (a["iou"]["vehicle"], t["iou"]["vehicle"]))))
 
 
 def _add_calibrate(sub) -> None:

@@ -76,7 +76,11 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
         never = with_errors["single_in_mask_camera"]["precision"][name] is None
         assert never == all(p is None for p in e["precision_per_height"]), name
         assert never <= (e["false_positives"] == 0), name
-    assert not [k for k in figures if k.startswith("errors_")]  # only when asked
+    assert "inside mask_swarm by region" in r.stdout and "peers_unsupported" in r.stdout
+    for key, scored in (("regions_alone_in_mask_swarm", "single_in_mask_swarm"),
+                        ("regions_collaborative_in_mask_swarm", "collaborative_in_mask_swarm")):
+        assert sum(v["voxels"] for v in with_errors[key].values()) == with_errors[scored]["voxels"], key
+    assert not [k for k in figures if k.startswith(("errors_", "regions_"))]  # only when asked
 
 
 @pytest.mark.slow  # three trainings: 40 s on 2 idle AMD EPYC cores
