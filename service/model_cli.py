@@ -252,7 +252,9 @@ def _add_eval(sub) -> None:
                    help="also say where the errors lie, alone inside mask_camera, and alone and with peers inside "
                         "mask_swarm: per class, the false positives' distance to the nearest true voxel, the share "
                         "on a camera ray in front of one, and "
-                        "precision and recall per height level (docs/MODEL.md, \"Where the errors lie\")")
+                        "precision and recall per height level; and mask_swarm's metrics in the UAV's own view and "
+                        "where only peers see, split by whether a peer delivered the pillar (docs/MODEL.md, "
+                        "\"Where the errors lie\")")
     p.add_argument("--depth-oracle", action="store_true",
                    help="with --checkpoint, for a model trained with --depth-oracle on: the labels' first-hit depth "
                         "gates its image attention, as in its training")
