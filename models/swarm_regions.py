@@ -3,8 +3,8 @@ part is predicted alone and with peers. Inside `mask_swarm` a voxel is:
 
 - `own_view`: in the UAV's own `mask_camera`;
 - `peers_delivered`: seen only by peers, and its pillar reached the ego from at least one of them;
-- `peers_unsupported`: seen only by peers, the ego requested its pillar, and no peer supports it
-  (no peer's quality passed ξ there, so nobody sent it);
+- `peers_unsupported`: seen only by peers, the ego requested its pillar, and no peer sent it (no
+  peer's grid covers it, or no peer's quality passed ξ there);
 - `peers_unrequested`: seen only by peers, and the ego did not request its pillar (its own quality
   passed ξ there).
 
@@ -81,6 +81,7 @@ class RegionMetrics:
     def summary(self) -> dict:
         true = np.stack([m.cm.sum(1) for m in self.metrics])  # [region, class] true voxels
         total = true.sum(0)  # [class]
+
         def share(r: int, c: int) -> float | None:
             return None if total[c] == 0 else round(float(true[r, c] / total[c]), 4)
 

@@ -146,6 +146,7 @@ def test_the_depth_and_image_class_weights_reach_the_total_loss(tiny_bench, tmp_
     assert r.returncode == 2 and "depth_weight: 0.25 in the run, 1.0 now" in r.stderr
 
 
+@pytest.mark.slow  # a lever not in the bundle: 14 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_with_the_depth_head_as_a_target_only(tiny_bench, tmp_path):
     out = tmp_path / "depth-aux"
     r = train_steps(tiny_bench, out, 1, "--depth-bins", "8", "--depth-attention", "off")
@@ -162,6 +163,7 @@ def test_train_with_the_depth_head_as_a_target_only(tiny_bench, tmp_path):
     assert r.returncode == 2 and "pass --depth-bins N with it" in r.stderr and not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow  # a lever not in the bundle: 22 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_with_the_ground_plane_prior(tiny_bench, tmp_path):
     """--depth-prior on: the depth head reads the ground plane; --ground-gate on: the gate takes it on ground
     pixels (what they change: test_depth.py). They need --depth-bins (and the gate, --image-classes), and a
@@ -185,6 +187,7 @@ def test_train_with_the_ground_plane_prior(tiny_bench, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow  # a lever not in the bundle: 17 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_with_the_depth_head_binned_by_height(tiny_bench, tmp_path):
     """--depth-space height: the depth head's bins are the surface's height (what it changes: test_depth.py);
     it needs --depth-bins, does not take the ground plane, and a resumed run cannot change it."""
@@ -205,6 +208,7 @@ def test_train_with_the_depth_head_binned_by_height(tiny_bench, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow  # a lever not in the bundle: 39 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_and_eval_with_the_depth_oracle(tiny_bench, tmp_path):
     """--depth-oracle on: the labels' first-hit depth gates the attention in training and in eval; both refuse
     it without the depth gate, and resume refuses a change."""
@@ -263,6 +267,7 @@ def test_train_with_depth_lovasz_and_bfloat16_then_eval(tiny_bench, tmp_path):
     assert r.returncode == 2 and "amp: True in the run, False now" in r.stderr
 
 
+@pytest.mark.slow  # a lever not in the bundle: 17 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_with_a_finer_query_grid(tiny_bench, tmp_path):
     out = tmp_path / "fine"
     r = train_steps(tiny_bench, out, 1, "--query-downsample", "2,2,2")
@@ -319,6 +324,7 @@ def test_train_with_ray_depth_learns_the_mix(tiny_bench, tmp_path):
     assert all(float(layer.image_attn.ray.out.weight.detach().abs().max()) > 0 for layer in model.safe.layers)
 
 
+@pytest.mark.slow  # a lever not in the bundle: 22 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_with_line_of_sight_learns_it_and_export_says_it_cannot_carry_it(tiny_bench, tmp_path):
     out, model = _trained_with(tiny_bench, tmp_path, "--line-of-sight", "line_of_sight")
     assert float(model.los.out.weight.detach().abs().max()) > 0  # it starts at zero: trained
@@ -375,6 +381,7 @@ def test_torchrun_two_processes_train_with_distributed_data_parallel(tiny_bench,
     assert summary["world_size"] == 2 and summary["steps"] == 1
 
 
+@pytest.mark.slow  # a lever not in the bundle: 11 s of training and checks on 2 AMD EPYC cores (a slow hour)
 def test_train_with_first_stride_4_keeps_it_and_the_image_heads_on_stride_8(tiny_bench, tmp_path):
     out = tmp_path / "fine"
     r = train_steps(tiny_bench, out, 2, "--first-stride", "4", "--image-classes", "on")
