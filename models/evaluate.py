@@ -97,9 +97,9 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     """Every setting on the same frames of `ds` (fitted to the model), each frame's UAVs encoded once:
     per setting, the occupancy metrics inside mask_camera and mask_swarm, the pillar coverage and
     the bytes of every transmission (and, where the setting asks, where the errors lie, and the
-    metrics per region of what the peers deliver: swarm_regions.py, by the first collaborating
-    setting's DMPG, so that every setting is scored in the same regions). With `depth_oracle`, the
-    labels' first-hit depth gates the attention (`encode_frame`)."""
+    metrics per region of what the peers deliver: swarm_regions.py, by what the first collaborating
+    setting transmitted, so that every setting is scored in the same regions). With `depth_oracle`,
+    the labels' first-hit depth gates the attention (`encode_frame`)."""
     from tqdm import tqdm
 
     from .network.wire import WireConfig
@@ -109,7 +109,10 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     depth = model.cfg.output_grid.shape[2]
     errors = {s.name: {m: ErrorStructure(depth) for m in s.errors} for s in settings}
     regions = {s.name: RegionMetrics() for s in settings if s.regions}
-    region_dmpg = next((dmpgs[s.name] for s in settings if s.collaborate), model.dmpg)
+    # the first collaborating setting runs first on each frame: its transmissions set everyone's regions
+    order = sorted(settings, key=lambda s: not s.collaborate)
+    if regions:
+        _check_regions_source(order[0], [s for s in settings if s.regions])
     C, grid_cells = model.aar.out_channels, int(np.prod(model.bev_geometry.shape))
     model.eval()
     with torch.no_grad():
@@ -117,7 +120,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
             f = ds.load(scene, frame)
             enc, world, altitude = encode_frame(model, f, depth_oracle)
             delivery = {}  # per swarm (its UAVs): the ego's (requested, delivered) pillars [K, Y', X']
-            for s in settings:
+            for s in order:
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
                 cam, swarm, coverage, sizes = metrics[s.name]
                 for uavs, scored in swarms_of(s, f.num_uavs):
@@ -125,6 +128,8 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                     out = model.exchange({k: v[:, uavs] for k, v in enc.items()}, world[:, uavs], altitude[:, uavs],
                                          s.collaborate, wire, dmpgs[s.name])
                     labels = labels_xyz(out["logits"])[0].numpy()
+                    if regions and s is order[0]:
+                        delivery[tuple(uavs)] = pillar_delivery(out, K)
                     cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
                     for k in scored:
                         u = uavs[k]
@@ -139,11 +144,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                                 camera_centres(f.cam_from_ego, f.world_from_ego, u, uavs), f.grid)
                         swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
                         if s.regions:
-                            key = tuple(uavs)
-                            if key not in delivery:
-                                delivery[key] = pillar_delivery(region_dmpg, enc["bev_feat"][0, uavs],
-                                                                altitude[0, uavs], world[0, uavs])
-                            requested, delivered = delivery[key]
+                            requested, delivered = delivery[tuple(uavs)]
                             where = voxel_regions(f.mask_camera[u], f.mask_swarm[u], requested[k], delivered[k],
                                                   model.cfg.query_downsample)
                             regions[s.name].update(labels[k], f.semantics[u], where)
@@ -169,6 +170,16 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
         if s.regions:
             results[s.name]["regions"] = regions[s.name].summary()
     return results
+
+
+def _check_regions_source(source: Setting, scored: list[Setting]) -> None:
+    """The regions come from `source`'s transmissions: it must collaborate, and every setting scored in
+    them must run the same swarms."""
+    if not source.collaborate:
+        raise ValueError("Setting.regions needs a collaborating setting, whose transmissions define the regions")
+    if other := [s.name for s in scored if (s.uavs, s.every_ego) != (source.uavs, source.every_ego)]:
+        raise ValueError(f"Setting.regions: {', '.join(other)} must run the swarms of {source.name!r} "
+                         "(the same uavs and every_ego)")
 
 
 def swarms_of(s: Setting, num_uavs: int) -> list[tuple[list[int], list[int]]]:

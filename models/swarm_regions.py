@@ -8,10 +8,10 @@ part is predicted alone and with peers. Inside `mask_swarm` a voxel is:
 - `peers_unrequested`: seen only by peers, and the ego did not request its pillar (its own quality
   passed ξ there).
 
-The delivery is what the collaborating setting's DMPG selects (`DMPG.select`, the rule of
-`MCOP.exchange`), before any byte budget. It says how much of a class's with-peers figure is capped
-by what peers offer at ξ, rather than by how well what arrives is fused (docs/MODEL.md, "Where the
-errors lie")."""
+The delivery is what the collaborating setting's exchange transmitted (`MCOP.exchange`: in
+`mcop-edge eval`, its DMPG selection, with no byte budget). It says how much of a class's
+with-peers figure is capped by what peers offer at ξ, rather than by how well what arrives is
+fused (docs/MODEL.md, "Where the errors lie")."""
 
 from __future__ import annotations
 
@@ -21,28 +21,17 @@ import torch
 from mcop_edge.runtime.classes import CLASS_NAMES, SEMANTIC_IDS
 from mcop_edge.runtime.miou import OccupancyMetrics
 
-from .network.dmpg import DMPG
-from .network.mcop import planar_src_from_dst
-
 REGIONS = ("own_view", "peers_delivered", "peers_unsupported", "peers_unrequested")
 OUTSIDE = -1  # a voxel outside mask_swarm
 
 
-def pillar_delivery(dmpg: DMPG, bev: torch.Tensor, altitude: torch.Tensor,
-                    world_from_ego: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """One swarm of K UAVs: bev [K, C, Y', X'], altitude [K] m, world_from_ego [K, 4, 4] → (requested,
-    delivered), bool [K, Y', X'] each, in each ego's grid: the pillars the ego asks for, and those at
-    least one of its peers sends it."""
-    masks = dmpg(bev, altitude)
-    K = bev.shape[0]
-    delivered = torch.zeros_like(masks["request"])  # [K, Y', X']
-    for k in range(K):
-        for j in range(K):
-            if j != k:
-                A = planar_src_from_dst(world_from_ego[k:k + 1], world_from_ego[j:j + 1])  # [1, 3, 3]
-                _, cells = dmpg.select(bev[j:j + 1], masks["support"][j:j + 1], masks["request"][k:k + 1], A)
-                delivered[k] |= cells[0]
-    return masks["request"].numpy(), delivered.numpy()
+def pillar_delivery(exchanged: dict[str, torch.Tensor], K: int) -> tuple[np.ndarray, np.ndarray]:
+    """`MCOP.exchange`'s outputs for one swarm of K UAVs (batch 1) → (requested, delivered), bool
+    [K, Y', X'] each, in each ego's grid: the pillars the ego asks for (not its own support), and
+    those at least one of its peers sent it."""
+    requested = ~exchanged["support"][0].numpy()  # [K, Y', X']
+    sent = exchanged["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major (none alone)
+    return requested, sent.reshape(K, K - 1, *sent.shape[1:]).any(1)
 
 
 def voxel_regions(mask_camera: np.ndarray, mask_swarm: np.ndarray, requested: np.ndarray, delivered: np.ndarray,

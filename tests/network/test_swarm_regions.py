@@ -37,7 +37,7 @@ def test_delivery_is_what_the_exchange_transmits_to_each_ego(tiny_bench):
     with torch.no_grad():
         enc, world, altitude = encode_frame(model, f)
         out = model.exchange(enc, world, altitude)
-        requested, delivered = pillar_delivery(model.dmpg, enc["bev_feat"][0], altitude[0], world[0])
+        requested, delivered = pillar_delivery(out, f.num_uavs)
         own_request = model.dmpg(enc["bev_feat"][0], altitude[0])["request"].numpy()
     K = f.num_uavs
     sent = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
