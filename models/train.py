@@ -21,7 +21,7 @@ from mcop_edge.runtime import geometry as G
 
 from .checkpoint import config_from_dict, read_checkpoint, save_checkpoint
 from .data.augment import AugmentConfig, augment_camera
-from .data.image_targets import camera_first_hits
+from .data.image_targets import camera_first_hits, mark_tall_vehicles
 from .data.source import ModelInput, open_dataset, spread
 from .network.backbone import FIRST_LEVEL_STRIDE
 from .network.config import network_config
@@ -48,6 +48,7 @@ class TrainConfig:
     ground_gate: bool = False  # with the depth gate and image_classes: the gate takes the plane on ground pixels
     depth_space: str = "camera"  # with depth_bins: the bins' camera z, or "height" of the surface (network/config.py)
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
+    tall_vehicles: bool = False  # with image_classes: one more image class, vehicles reaching 3.2 m (image_targets.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
@@ -101,15 +102,18 @@ def supervised_counts(ds, collab: bool, frames: int = 100) -> np.ndarray:
 class SwarmTorchDataset(Dataset):
     """Frames of any dataset source, fitted to the model, as tensors; augmented per camera with the
     calibration kept consistent. With `depth_max`, also each camera's first-hit depth and class
-    [K, N, h, w] on the stride-8 cells (image_targets.py), from the augmented calibration."""
+    [K, N, h, w] on the stride-8 cells (image_targets.py), from the augmented calibration; with
+    `tall_vehicles` too, the class marks the vehicles that reach 3.2 m (`mark_tall_vehicles`)."""
 
     def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int, fit: ModelInput,
-                 depth_max: float | None = None) -> None:
+                 depth_max: float | None = None, tall_vehicles: bool = False) -> None:
+        if tall_vehicles and depth_max is None:
+            raise ValueError("tall_vehicles marks the first hits' classes: pass depth_max with it")
         self.ds = open_dataset(root, split=split, fit=fit)
         if len(self.ds) == 0:
             raise ValueError(f"{root} has no {split} frames")
         self.augment, self.seed, self.epoch = augment, seed, 0
-        self.depth_max = depth_max
+        self.depth_max, self.tall_vehicles = depth_max, tall_vehicles
 
     def __len__(self) -> int:
         return len(self.ds)
@@ -131,6 +135,10 @@ class SwarmTorchDataset(Dataset):
         if self.depth_max is not None:
             H, W = images.shape[2:4]
             depth, cls = camera_first_hits(f.semantics, f.grid, e2p, (W, H), FIRST_LEVEL_STRIDE, self.depth_max)
+            if self.tall_vehicles:
+                cls = np.stack([[mark_tall_vehicles(f.semantics[k], f.grid, e2p[k, c], depth[k, c], cls[k, c],
+                                                    FIRST_LEVEL_STRIDE) for c in range(f.num_cameras)]
+                                for k in range(f.num_uavs)])
             item["depth"] = torch.from_numpy(depth)  # [K, N, h, w], inf: none
             item["image_class"] = torch.from_numpy(cls)
         return item
@@ -146,6 +154,7 @@ def build_model(cfg: TrainConfig) -> MCOP:
                          aar_straight_through=cfg.aar_straight_through, depth_bins=cfg.depth_bins,
                          depth_attention=cfg.depth_attention, depth_prior=cfg.depth_prior,
                          ground_gate=cfg.ground_gate, depth_space=cfg.depth_space, image_classes=cfg.image_classes,
+                         tall_vehicles=cfg.tall_vehicles,
                          ray_depth=cfg.ray_depth, line_of_sight=cfg.line_of_sight, **overrides)
     return MCOP(net)
 
@@ -267,7 +276,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     model = model.to(device)
     data = SwarmTorchDataset(cfg.data, "train", AugmentConfig() if cfg.augment else None, cfg.seed,
                              ModelInput.of(model.cfg),
-                             model.cfg.depth_max if model.cfg.depth_bins or model.cfg.image_classes else None)
+                             model.cfg.depth_max if model.cfg.depth_bins or model.cfg.image_classes else None,
+                             model.cfg.tall_vehicles)
     sampler = DistributedSampler(data, seed=cfg.seed) if distributed else None
     generator = torch.Generator().manual_seed(cfg.seed)
     loader = DataLoader(data, batch_size=cfg.batch_frames, shuffle=sampler is None, sampler=sampler,

@@ -172,6 +172,9 @@ def _add_loss_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-classes", type=_on_off, default=False, metavar="on|off",
                    help="on: an auxiliary head learns each pixel's class from the labels (training only, not "
                         "exported); off (default)")
+    p.add_argument("--tall-vehicles", type=_on_off, default=False, metavar="on|off",
+                   help="with --image-classes on: on, the image class head also tells the vehicles that reach 3.2 m "
+                        "(buses, trucks) from the rest (training only); off (default)")
     p.add_argument("--lovasz", type=_weight, default=0.0, metavar="WEIGHT",
                    help="add Lovász-softmax on the semantics with this weight (docs/MODEL.md); 0 (default): off")
     p.add_argument("--affinity", type=_weight, default=0.0, metavar="WEIGHT",
@@ -195,6 +198,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.ground_gate and not (args.depth_bins and args.depth_attention and args.image_classes):
         raise CliError("--ground-gate on mixes the ground plane into the depth gate where the image class head sees "
                        "ground: pass --depth-bins N and --image-classes on with it (and not --depth-attention off)")
+    if args.tall_vehicles and not args.image_classes:
+        raise CliError("--tall-vehicles on is a class of the image class head: pass --image-classes on with it")
     if args.depth_space == "height" and not args.depth_bins:
         raise CliError("--depth-space height bins the depth head by height: pass --depth-bins N with it (16, the "
                        "labels' levels)")
@@ -213,7 +218,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                          head_activation=args.head_activation, query_downsample=args.query_downsample,
                          image_size=args.image_size, lovasz=args.lovasz,
                          affinity=args.affinity, height_weights=args.height_weights,
-                         image_classes=args.image_classes, depth_weight=args.depth_weight,
+                         image_classes=args.image_classes, tall_vehicles=args.tall_vehicles,
+                         depth_weight=args.depth_weight,
                          image_class_weight=args.image_class_weight, save_every=args.save_every,
                          threshold=args.threshold,
                          select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,

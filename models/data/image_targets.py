@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcop_edge.runtime.classes import FREE
+from mcop_edge.runtime.classes import FREE, NUM_CLASSES, VEHICLE
 from mcop_edge.runtime.grid import EgoGrid
 
+# A vehicle whose voxels reach this height above the grid's floor is a bus or a truck: the benchmark's cars
+# top out at 1.9-2.1 m and its vans at 2.4-2.9 m, its buses at 3.5-3.9 m (docs/MODEL.md, "Where the errors lie").
+TALL_VEHICLE_HEIGHT = 3.2  # m: the top of the labels' level 1 on the benchmark's 1.6 m levels
+TALL_VEHICLE = NUM_CLASSES  # the image class of a cell whose first hit is on such a vehicle (`mark_tall_vehicles`)
 RAYS_PER_CHUNK = 4096  # rays sampled together (points in flight: rays × BLOCK_SAMPLES × 3 float64)
 BLOCK_SAMPLES = 32  # samples along each ray per block; a ray that has hit is dropped before the next
 
@@ -106,3 +110,28 @@ def camera_first_hits(semantics: np.ndarray, grid: EgoGrid, ego_to_pixel: np.nda
              for c in range(ego_to_pixel.shape[1])] for k in range(len(semantics))]
     return (np.asarray([[d for d, _ in row] for row in hits], np.float32),
             np.asarray([[c for _, c in row] for row in hits], np.uint8))
+
+
+def mark_tall_vehicles(semantics: np.ndarray, grid: EgoGrid, ego_to_pixel: np.ndarray, depth: np.ndarray,
+                       cls: np.ndarray, stride: int) -> np.ndarray:
+    """The image classes uint8 [h, w] of `first_hit` (depth float32 [h, w] m, cls uint8 [h, w]) with one more
+    class: TALL_VEHICLE where the first hit is a vehicle voxel whose column (the voxels above and below
+    it) holds vehicle in a voxel whose top is more than TALL_VEHICLE_HEIGHT above the grid's floor
+    (the benchmark's level 2 and up, 3.2-4.8 m, or any level above). The side
+    of a bus is then as tall as its roof: the class says which vehicle the pixel shows, not where on
+    it the ray lands. semantics uint8 [X, Y, Z] on `grid`; ego_to_pixel [4, 4] the camera's."""
+    h, w = cls.shape
+    out = cls.copy()
+    hit = np.nonzero((cls.reshape(-1) == VEHICLE) & np.isfinite(depth.reshape(-1)))[0]  # [M] cells
+    if len(hit) == 0:
+        return out
+    u, v = cell_centres((h, w), stride)
+    z = depth.reshape(-1)[hit].astype(np.float64) + 1e-3  # a millimetre past the float32 depth: inside the voxel
+    inv = np.linalg.inv(np.asarray(ego_to_pixel, np.float64))
+    points = (inv @ np.stack([u[hit] * z, v[hit] * z, z, np.ones_like(z)]))[:3].T  # [M, 3] ego
+    idx, inside = grid.index_of(points)  # the hit voxel: first_hit's depth is its first sample inside it
+    idx, hit = idx[inside], hit[inside]
+    first_tall = int(np.floor(TALL_VEHICLE_HEIGHT / grid.voxel_size[2] + 1e-9))  # the lowest level topping it
+    columns = semantics[idx[:, 0], idx[:, 1], first_tall:]  # [M, Z - first_tall]
+    out.reshape(-1)[hit[(columns == VEHICLE).any(1)]] = TALL_VEHICLE
+    return out

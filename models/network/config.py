@@ -57,6 +57,9 @@ class MCOPConfig:
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the stride-8 map for the decoder (line_of_sight.py)
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
+    # with image_classes: one more image class, a vehicle that reaches 3.2 m (a bus, not a car), so that the
+    # backbone learns which vehicles are tall (image_targets.py, `mark_tall_vehicles`)
+    tall_vehicles: bool = False
     compress: str = "aar"  # aar | avg | conv | none
     bev_channels: int = 8  # transmitted channels (the paper's 1.19 MB at 250² implies about 5)
     aar_threshold: float = 0.5  # θ on the auxiliary occupancy probability
@@ -86,6 +89,8 @@ class MCOPConfig:
         if self.ground_gate and not (self.depth_gate and self.image_classes):
             raise ValueError("ground_gate mixes the ground plane into the depth gate where the image class head "
                              "sees ground: it needs depth_bins > 0, depth_attention and image_classes")
+        if self.tall_vehicles and not self.image_classes:
+            raise ValueError("tall_vehicles is a class of the image class head: it needs image_classes")
         if self.depth_space not in DEPTH_SPACES:
             raise ValueError(f"unknown depth_space {self.depth_space!r}; choose one of {DEPTH_SPACES}")
         if self.depth_space == "height" and (not self.depth_bins or self.depth_prior or self.ground_gate):

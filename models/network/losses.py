@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from mcop_edge.runtime.classes import FREE
+from mcop_edge.runtime.classes import FREE, VEHICLE
 
 from .depth import depth_loss
 
@@ -155,6 +155,15 @@ def observed_share(seen: torch.Tensor, observable: torch.Tensor, downsample: tup
     return (hits / total.clamp(min=1.0)).transpose(1, 2)
 
 
+def image_class_loss(logits: torch.Tensor, target: torch.Tensor, class_weight: torch.Tensor | None) -> torch.Tensor:
+    """Weighted cross-entropy of the image class head: logits [M, classes, h, w] against target [M, h, w]
+    (FREE: nothing in the grid), with the voxel classes' weights [7] (or None). A head with one more class
+    (`MCOPConfig.tall_vehicles`: image_targets.TALL_VEHICLE last) weighs its tall vehicles as vehicles."""
+    if class_weight is not None and logits.shape[1] == len(class_weight) + 1:
+        class_weight = torch.cat([class_weight, class_weight[VEHICLE:VEHICLE + 1]])
+    return F.cross_entropy(logits, target.long(), class_weight)
+
+
 def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision: torch.Tensor,
               mask_camera: torch.Tensor, mask_swarm: torch.Tensor, downsample: tuple[int, int, int],
               cfg: LossConfig, depth: torch.Tensor | None = None, depth_max: float = 0.0,
@@ -163,7 +172,8 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     bool [B, K, X, Y, Z] (mask_swarm when collaborating, mask_camera alone); mask_camera and
     mask_swarm [B, K, X, Y, Z] for the perception target; depth [B, K, N, h, w] camera z of each
     stride-8 cell's first hit (inf: none) for a model with a depth head, image_class [B, K, N, h, w]
-    its class (FREE: none) for one with an image class head. Returns the total and each term."""
+    its class (FREE: none; image_targets.TALL_VEHICLE with `tall_vehicles`) for one with an image class
+    head. Returns the total and each term."""
     logits = out["logits"].flatten(0, 1)  # [M, classes, Z, Y, X]
     sem = semantics.flatten(0, 1).long()
     target = sem.permute(0, 3, 2, 1)  # [M, Z, Y, X]
@@ -212,7 +222,7 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     if "image_class_logits" in out:
         if image_class is None:
             raise ValueError("the model has an image class head: pass the image class targets")
-        ic = F.cross_entropy(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2).long(), weight)
+        ic = image_class_loss(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2), weight)
         total = total + cfg.image_class_weight * ic
         terms["image_class"] = ic.detach()
     return {"loss": total, **terms}

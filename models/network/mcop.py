@@ -36,7 +36,8 @@ class MCOP(nn.Module):
                                     layers=cfg.safe_layers, ffn_dims=cfg.ffn_dims, ray_depth=cfg.ray_depth))
         self.depth = DepthHead(cfg.embed_dims, cfg.depth_bins, cfg.depth_attention,
                                cfg.depth_prior) if cfg.depth_bins else None
-        self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes) if cfg.image_classes else None
+        self.image_classes = ImageClassHead(cfg.embed_dims, cfg.num_classes + cfg.tall_vehicles) \
+            if cfg.image_classes else None  # with tall_vehicles one more class: image_targets.TALL_VEHICLE
         self.aar = AAR(cfg.embed_dims, q.shape[2], cfg.bev_channels, cfg.compress, cfg.aar_threshold,
                        cfg.aar_straight_through)
         self.bev_geometry = BevGeometry(shape=(q.shape[1], q.shape[0]), cell=(q.voxel_size[1], q.voxel_size[0]))
@@ -55,7 +56,7 @@ class MCOP(nn.Module):
         """images uint8 [B, N, H, W, 3] RGB, ego_to_pixel [B, N, 4, 4] → occ_feat [B, C, Z', Y', X'],
         bev_feat [B, C_bev, Y', X'], occupancy_logits [B, Z', Y', X'], with `line_of_sight` los_feat
         [B, C_dec, Z, Y, X] (the output grid's own samples of the image, for `fuse`), and with their
-        heads depth_logits [B, N, bins + 1, h0, w0] and image_class_logits [B, N, classes, h0, w0] on
+        heads depth_logits [B, N, bins + 1, h0, w0] and image_class_logits [B, N, classes (+ 1), h0, w0] on
         the stride-8 map (for the training losses; the export keeps only occ_feat and bev_feat).
         known_depth [B, N, h0, w0]: each stride-8 cell's first-hit camera z (m, inf: none) from the
         labels, which then gates the attention in place of the depth head (`depth.known_depth_logits`,
