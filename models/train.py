@@ -48,7 +48,7 @@ class TrainConfig:
     ground_gate: bool = False  # with the depth gate and image_classes: the gate takes the plane on ground pixels
     depth_space: str = "camera"  # with depth_bins: the bins' camera z, or "height" of the surface (network/config.py)
     image_classes: bool = False  # auxiliary image-plane class head (network/image_aux.py)
-    tall_vehicles: bool = False  # with image_classes: one more image class, vehicles reaching 3.2 m (image_targets.py)
+    tall_vehicles: bool = False  # with image_classes: one more image class, vehicles above 3.2 m (image_targets.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
@@ -103,7 +103,7 @@ class SwarmTorchDataset(Dataset):
     """Frames of any dataset source, fitted to the model, as tensors; augmented per camera with the
     calibration kept consistent. With `depth_max`, also each camera's first-hit depth and class
     [K, N, h, w] on the stride-8 cells (image_targets.py), from the augmented calibration; with
-    `tall_vehicles` too, the class marks the vehicles that reach 3.2 m (`mark_tall_vehicles`)."""
+    `tall_vehicles` too, the class marks the vehicles that reach above 3.2 m (`mark_tall_vehicles`)."""
 
     def __init__(self, root: str, split: str, augment: AugmentConfig | None, seed: int, fit: ModelInput,
                  depth_max: float | None = None, tall_vehicles: bool = False) -> None:

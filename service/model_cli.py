@@ -173,8 +173,8 @@ def _add_loss_flags(p: argparse.ArgumentParser) -> None:
                    help="on: an auxiliary head learns each pixel's class from the labels (training only, not "
                         "exported); off (default)")
     p.add_argument("--tall-vehicles", type=_on_off, default=False, metavar="on|off",
-                   help="with --image-classes on: on, the image class head also tells the vehicles that reach 3.2 m "
-                        "(buses, trucks) from the rest (training only); off (default)")
+                   help="with --image-classes on: on, the image class head also tells the vehicles that reach above "
+                        "3.2 m (buses, trucks) from the rest (training only); off (default)")
     p.add_argument("--lovasz", type=_weight, default=0.0, metavar="WEIGHT",
                    help="add Lovász-softmax on the semantics with this weight (docs/MODEL.md); 0 (default): off")
     p.add_argument("--affinity", type=_weight, default=0.0, metavar="WEIGHT",

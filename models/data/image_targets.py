@@ -117,9 +117,8 @@ def mark_tall_vehicles(semantics: np.ndarray, grid: EgoGrid, ego_to_pixel: np.nd
     """The image classes uint8 [h, w] of `first_hit` (depth float32 [h, w] m, cls uint8 [h, w]) with one more
     class: TALL_VEHICLE where the first hit is a vehicle voxel whose column (the voxels above and below
     it) holds vehicle in a voxel whose top is more than TALL_VEHICLE_HEIGHT above the grid's floor
-    (the benchmark's level 2 and up, 3.2-4.8 m, or any level above). The side
-    of a bus is then as tall as its roof: the class says which vehicle the pixel shows, not where on
-    it the ray lands. semantics uint8 [X, Y, Z] on `grid`; ego_to_pixel [4, 4] the camera's."""
+    (on the benchmark: in level 2, 3.2-4.8 m, or higher). The side of a bus is then as tall as its
+    roof: the class says which vehicle the pixel shows, not where on it the ray lands. semantics uint8 [X, Y, Z] on `grid`; ego_to_pixel [4, 4] the camera's."""
     h, w = cls.shape
     out = cls.copy()
     hit = np.nonzero((cls.reshape(-1) == VEHICLE) & np.isfinite(depth.reshape(-1)))[0]  # [M] cells

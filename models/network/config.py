@@ -57,7 +57,7 @@ class MCOPConfig:
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the stride-8 map for the decoder (line_of_sight.py)
     image_classes: bool = False  # auxiliary per-pixel classes on the stride-8 map (image_aux.py), training only
-    # with image_classes: one more image class, a vehicle that reaches 3.2 m (a bus, not a car), so that the
+    # with image_classes: one more image class, a vehicle that reaches above 3.2 m (a bus, not a car), so that the
     # backbone learns which vehicles are tall (image_targets.py, `mark_tall_vehicles`)
     tall_vehicles: bool = False
     compress: str = "aar"  # aar | avg | conv | none
