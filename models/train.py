@@ -61,6 +61,7 @@ class TrainConfig:
     affinity: float = 0.0  # weight of the scene-class affinity terms (losses.py); 0: off
     depth_weight: float = LossConfig.depth_weight  # of the depth head's cross-entropy, with depth_bins
     image_class_weight: float = LossConfig.image_class_weight  # of the image class head's, with image_classes
+    image_lovasz: float = 0.0  # with image_classes: weight of Lovász-softmax on the image class head (losses.py)
     amp: bool = False  # bfloat16 autocast in the forward (CPU with AMX, or CUDA); the losses stay float32
     wire: bool = True  # transmissions go through the wire's rounding, trimming and losses (network/wire.py)
     wire_int8_share: float = WireConfig.int8_share
@@ -163,7 +164,7 @@ def build_model(cfg: TrainConfig) -> MCOP:
 # depend on them); max_steps may change, which is how a run is stopped early and continued.
 RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment", "epochs", "lovasz", "affinity",
                 "depth_weight", "image_class_weight", "amp", "wire", "wire_int8_share", "wire_trim_share",
-                "wire_drop_share", "depth_oracle", "init", "height_weights")
+                "wire_drop_share", "depth_oracle", "init", "height_weights", "image_lovasz")
 
 
 # network fields without weights of their own, which a fine-tune (--init) may change: a trained softplus
@@ -210,7 +211,7 @@ def loss_config(cfg: TrainConfig, ds) -> LossConfig:
     heights = height_weights(counts.tolist()) if cfg.height_weights else None
     return LossConfig(class_weight=class_weights(counts.sum(1).tolist()), height_weight=heights,
                       lovasz_weight=cfg.lovasz, affinity_weight=cfg.affinity, depth_weight=cfg.depth_weight,
-                      image_class_weight=cfg.image_class_weight)
+                      image_class_weight=cfg.image_class_weight, image_lovasz_weight=cfg.image_lovasz)
 
 
 def wire_config(cfg: TrainConfig) -> WireConfig | None:
@@ -256,6 +257,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     if cfg.depth_oracle and not (cfg.depth_bins and cfg.depth_attention):
         raise ValueError("--depth-oracle gates the depth-aware attention with the labels' depth: pass "
                          "--depth-bins N (and not --depth-attention off) with it")
+    if cfg.image_lovasz and not cfg.image_classes:
+        raise ValueError("--image-lovasz is a loss of the image class head: pass --image-classes on with it")
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")

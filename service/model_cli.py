@@ -188,6 +188,10 @@ def _add_loss_flags(p: argparse.ArgumentParser) -> None:
                    help="weight of the depth head's cross-entropy, with --depth-bins (default 1)")
     p.add_argument("--image-class-weight", type=_weight, default=0.5, metavar="WEIGHT",
                    help="weight of the image class head's cross-entropy, with --image-classes on (default 0.5)")
+    p.add_argument("--image-lovasz", type=_weight, default=0.0, metavar="WEIGHT",
+                   help="with --image-classes on: add Lovász-softmax on the image class head's pixels with this "
+                        "weight, which counts the few vehicle pixels as much as the many ground ones (training "
+                        "only; docs/MODEL.md); 0 (default): off")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -200,6 +204,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                        "ground: pass --depth-bins N and --image-classes on with it (and not --depth-attention off)")
     if args.tall_vehicles and not args.image_classes:
         raise CliError("--tall-vehicles on is a class of the image class head: pass --image-classes on with it")
+    if args.image_lovasz and not args.image_classes:
+        raise CliError("--image-lovasz is a loss of the image class head: pass --image-classes on with it")
     if args.depth_space == "height" and not args.depth_bins:
         raise CliError("--depth-space height bins the depth head by height: pass --depth-bins N with it (16, the "
                        "labels' levels)")
@@ -220,7 +226,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                          affinity=args.affinity, height_weights=args.height_weights,
                          image_classes=args.image_classes, tall_vehicles=args.tall_vehicles,
                          depth_weight=args.depth_weight,
-                         image_class_weight=args.image_class_weight, save_every=args.save_every,
+                         image_class_weight=args.image_class_weight, image_lovasz=args.image_lovasz,
+                         save_every=args.save_every,
                          threshold=args.threshold,
                          select=args.select, wire=args.wire, wire_int8_share=args.wire_int8,
                          wire_trim_share=args.wire_trim, wire_drop_share=args.wire_drop, epochs=args.epochs,

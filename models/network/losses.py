@@ -34,6 +34,7 @@ class LossConfig:
     height_weight: tuple[tuple[float, ...], ...] | None = None  # [class][level] factor (height_weights); None: 1
     depth_weight: float = 1.0  # cross-entropy of the depth head (depth.py), when the model has one
     image_class_weight: float = 0.5  # cross-entropy of the image-plane class head (image_aux.py), if any
+    image_lovasz_weight: float = 0.0  # Lovász-softmax on the image class head's pixels, if any; 0: off
     lovasz_weight: float = 0.0  # Lovász-softmax on the semantics inside the supervision mask; 0: off
     affinity_weight: float = 0.0  # scene-class affinity (semantic + geometric) inside the mask; 0: off
 
@@ -164,6 +165,15 @@ def image_class_loss(logits: torch.Tensor, target: torch.Tensor, class_weight: t
     return F.cross_entropy(logits, target.long(), class_weight)
 
 
+def image_lovasz_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Lovász-softmax of the image class head over all its pixels: logits [M, classes, h, w] against
+    target [M, h, w] (every pixel has a class; FREE: nothing in the grid). Cross-entropy counts pixels,
+    so the few vehicle pixels hardly move it; this term is 1 − IoU per class present, so a class's
+    weight does not shrink with its area."""
+    probs = logits.float().softmax(1).movedim(1, -1).reshape(-1, logits.shape[1])  # [M·h·w, classes]
+    return lovasz_softmax(probs, target.flatten().long())
+
+
 def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision: torch.Tensor,
               mask_camera: torch.Tensor, mask_swarm: torch.Tensor, downsample: tuple[int, int, int],
               cfg: LossConfig, depth: torch.Tensor | None = None, depth_max: float = 0.0,
@@ -225,4 +235,8 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
         ic = image_class_loss(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2), weight)
         total = total + cfg.image_class_weight * ic
         terms["image_class"] = ic.detach()
+        if cfg.image_lovasz_weight:
+            il = image_lovasz_loss(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2))
+            total = total + cfg.image_lovasz_weight * il
+            terms["image_lovasz"] = il.detach()
     return {"loss": total, **terms}

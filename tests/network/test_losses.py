@@ -82,6 +82,36 @@ def test_lovasz_sorts_the_classes_in_one_call_to_each_class_s_own_loss_and_gradi
     torch.testing.assert_close(batched, logits.grad, rtol=1e-5, atol=1e-7)
 
 
+def test_image_lovasz_by_hand():
+    from mcop_edge.models.network.losses import image_lovasz_loss
+
+    # the three cells of test_lovasz_grad_and_softmax_by_hand as a 1 × 3 image: p(class 1) 0.9, 0.2, 0.6
+    p1 = torch.tensor([0.9, 0.2, 0.6])
+    logits = torch.stack([torch.zeros(3), torch.log(p1 / (1 - p1))])[None, :, None]  # [1, 2, 1, 3]
+    target = torch.tensor([[[1, 0, 1]]])
+    class1 = 0.4 * 0.5 + 0.2 / 6 + 0.1 / 3
+    class0 = 0.4 * 0.5 + 0.2 * 0.5
+    assert float(image_lovasz_loss(logits, target)) == pytest.approx((class0 + class1) / 2, rel=1e-5)
+
+
+def test_image_lovasz_counts_a_missed_small_class_as_much_as_a_large_one():
+    from mcop_edge.models.network.losses import image_class_loss, image_lovasz_loss
+
+    # 99 ground pixels and 1 vehicle pixel, all called ground with certainty (logit margin 20)
+    target = torch.zeros(1, 10, 10, dtype=torch.long)
+    target[0, 4, 4] = 4
+    logits = torch.zeros(1, 7, 10, 10)
+    logits[:, 0] = 20.0
+    # ground's IoU 99 / 100, vehicle's 0: 1 − (0.99 + 0) / 2, whatever the vehicle's area
+    assert float(image_lovasz_loss(logits, target)) == pytest.approx(1 - 0.99 / 2, rel=1e-4)
+    assert float(image_class_loss(logits, target, None)) == pytest.approx(20.0 / 100, rel=1e-3)  # the one pixel's
+    # logits [2, 7, 1, 1] from two images: their pixels are pooled, not averaged per image
+    two = torch.tensor([[[0]], [[4]]])
+    hard = torch.nn.functional.one_hot(two, 7).permute(0, 3, 1, 2).float() * 20.0
+    assert float(image_lovasz_loss(hard, two)) == pytest.approx(0.0, abs=1e-6)
+    assert float(image_lovasz_loss(hard.flip(0), two)) == pytest.approx(1.0, abs=1e-6)
+
+
 def test_scene_class_affinity_by_hand():
     from math import log
 

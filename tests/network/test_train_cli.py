@@ -133,16 +133,16 @@ def test_a_run_killed_mid_epoch_resumes_from_its_last_save_every_checkpoint(tiny
 def test_the_depth_and_image_class_weights_reach_the_total_loss(tiny_bench, tmp_path):
     out = tmp_path / "weights"
     r = train_steps(tiny_bench, out, 1, "--depth-bins", "8", "--image-classes", "on", "--depth-weight", "0.25",
-                    "--image-class-weight", "2")
+                    "--image-class-weight", "2", "--image-lovasz", "0.5")
     assert r.returncode == 0, r.stderr
     row = json.loads((out / "log.jsonl").read_text().splitlines()[-1])
     # LossConfig's other weights: communication 0.01, occupancy 1, perception 0.5; rows are rounded to 5 places
     expected = row["seg"] + 0.01 * row["com"] + row["occupancy"] + 0.5 * row["perception"] + \
-        0.25 * row["depth"] + 2.0 * row["image_class"]
-    assert abs(row["loss"] - expected) < 1e-4 and row["depth"] > 0.1
+        0.25 * row["depth"] + 2.0 * row["image_class"] + 0.5 * row["image_lovasz"]
+    assert abs(row["loss"] - expected) < 1e-4 and row["depth"] > 0.1 and 0 < row["image_lovasz"] <= 1
     assert json.loads((out / "train.json").read_text())["train"]["depth_weight"] == 0.25
     r = train_steps(tiny_bench, out, 2, "--depth-bins", "8", "--image-classes", "on", "--image-class-weight", "2",
-                    "--resume")
+                    "--image-lovasz", "0.5", "--resume")
     assert r.returncode == 2 and "depth_weight: 0.25 in the run, 1.0 now" in r.stderr
 
 
@@ -358,6 +358,8 @@ def test_train_and_eval_reject_bad_input(tiny_bench, tmp_path):
     assert r.returncode == 2 and "three whole numbers of 1 or more, X,Y,Z, got '2,2'" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--query-downsample", "3,2,2")
     assert r.returncode == 2 and "not divisible by query_downsample (3, 2, 2)" in r.stderr
+    r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--image-lovasz", "0.5")
+    assert r.returncode == 2 and "pass --image-classes on with it" in r.stderr
     r = run("train", "--data", tiny_bench["out"], "--out", str(tmp_path / "x"), "--select", "some")
     assert r.returncode == 2 and "invalid choice: 'some'" in r.stderr
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(tmp_path / "none.pt"))
