@@ -170,7 +170,7 @@ def image_lovasz_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tenso
     target [M, h, w] (every pixel has a class; FREE: nothing in the grid). Cross-entropy counts pixels,
     so the few vehicle pixels hardly move it; this term is 1 − IoU per class present, so a class's
     weight does not shrink with its area."""
-    probs = logits.float().softmax(1).movedim(1, -1).reshape(-1, logits.shape[1])  # [M·h·w, classes]
+    probs = logits.softmax(1).movedim(1, -1).reshape(-1, logits.shape[1])  # [M·h·w, classes]
     return lovasz_softmax(probs, target.flatten().long())
 
 
@@ -232,11 +232,13 @@ def mcop_loss(out: dict[str, torch.Tensor], semantics: torch.Tensor, supervision
     if "image_class_logits" in out:
         if image_class is None:
             raise ValueError("the model has an image class head: pass the image class targets")
-        ic = image_class_loss(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2), weight)
+        logits_c = out["image_class_logits"].flatten(0, 2)  # [B·K·N, classes, h, w]
+        target_c = image_class.flatten(0, 2)  # [B·K·N, h, w]
+        ic = image_class_loss(logits_c, target_c, weight)
         total = total + cfg.image_class_weight * ic
         terms["image_class"] = ic.detach()
         if cfg.image_lovasz_weight:
-            il = image_lovasz_loss(out["image_class_logits"].flatten(0, 2), image_class.flatten(0, 2))
+            il = image_lovasz_loss(logits_c, target_c)
             total = total + cfg.image_lovasz_weight * il
             terms["image_lovasz"] = il.detach()
     return {"loss": total, **terms}
