@@ -204,8 +204,6 @@ def cmd_train(args: argparse.Namespace) -> int:
                        "ground: pass --depth-bins N and --image-classes on with it (and not --depth-attention off)")
     if args.tall_vehicles and not args.image_classes:
         raise CliError("--tall-vehicles on is a class of the image class head: pass --image-classes on with it")
-    if args.image_lovasz and not args.image_classes:
-        raise CliError("--image-lovasz is a loss of the image class head: pass --image-classes on with it")
     if args.depth_space == "height" and not args.depth_bins:
         raise CliError("--depth-space height bins the depth head by height: pass --depth-bins N with it (16, the "
                        "labels' levels)")
