@@ -35,7 +35,7 @@ def config_to_dict(cfg: MCOPConfig) -> dict:
 LEGACY_DEFAULTS = {"depth_bins": 0, "depth_max": 120.0, "depth_attention": True, "depth_prior": False,
                    "ground_gate": False, "image_classes": False, "ray_depth": False, "line_of_sight": False,
                    "first_stride": 8, "head_activation": "softplus", "depth_space": "camera",
-                   "tall_vehicles": False}
+                   "tall_vehicles": False, "decoder_refine": False}
 
 
 def config_from_dict(d: dict) -> MCOPConfig:

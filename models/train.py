@@ -51,6 +51,7 @@ class TrainConfig:
     tall_vehicles: bool = False  # with image_classes: one more image class, vehicles above 3.2 m (image_targets.py)
     ray_depth: bool = False  # the image attention reads its anchors' camera depth (network/depth.py, RayDepthMix)
     line_of_sight: bool = False  # each output voxel samples the image for the decoder (network/line_of_sight.py)
+    decoder_refine: bool = False  # a residual 3-D convolution at the output's x-y resolution (network/cafi.py)
     query_downsample: tuple[int, int, int] | None = None  # output cells per voxel query (x, y, z); None: the preset's
     backbone_width: int | None = None  # the ResNet's base width; None: the preset's (tiny 16)
     first_stride: int | None = None  # the FPN's first stride, 4 or 8; None: the preset's (8)
@@ -156,7 +157,8 @@ def build_model(cfg: TrainConfig) -> MCOP:
                          depth_attention=cfg.depth_attention, depth_prior=cfg.depth_prior,
                          ground_gate=cfg.ground_gate, depth_space=cfg.depth_space, image_classes=cfg.image_classes,
                          tall_vehicles=cfg.tall_vehicles,
-                         ray_depth=cfg.ray_depth, line_of_sight=cfg.line_of_sight, **overrides)
+                         ray_depth=cfg.ray_depth, line_of_sight=cfg.line_of_sight,
+                         decoder_refine=cfg.decoder_refine, **overrides)
     return MCOP(net)
 
 
@@ -167,9 +169,11 @@ RESUME_FIXED = ("collab", "lr", "weight_decay", "batch_frames", "seed", "augment
                 "wire_drop_share", "depth_oracle", "init", "height_weights", "image_lovasz")
 
 
-# network fields without weights of their own, which a fine-tune (--init) may change: a trained softplus
-# head fine-tuned as silu keeps its quality (docs/RESULTS.md, "A cheaper activation in the occupancy head")
-INIT_MAY_CHANGE = ("head_activation",)
+# network fields which a fine-tune (--init) may change: head_activation has no weights (a trained softplus
+# head fine-tuned as silu keeps its quality: docs/RESULTS.md, "A cheaper activation in the occupancy head");
+# decoder_refine may be turned on, its block starting as the identity (network/cafi.py, RefineBlock3d)
+INIT_MAY_CHANGE = ("head_activation", "decoder_refine")
+REFINE_WEIGHTS = "cafi.refine."  # the state-dict prefix of the block decoder_refine adds
 
 
 def network_diffs(state: dict, model: MCOP, where: str, allowed: tuple[str, ...] = ()) -> list[str]:
@@ -198,10 +202,16 @@ def load_init(model: MCOP, path: str) -> None:
     the optimizer and schedule start anew."""
     state = read_checkpoint(path)
     diffs = network_diffs(state, model, path, allowed=INIT_MAY_CHANGE)
+    if config_from_dict(state["config"]).decoder_refine and not model.cfg.decoder_refine:
+        diffs.append(f"decoder_refine: True in {path}, False now (a fine-tune may add the block, not drop it)")
     if diffs:
         raise ValueError(f"--init {path} holds another network than these flags build (" + "; ".join(diffs)
                          + "); pass the flags it was trained with")
-    model.load_state_dict(state["model"])
+    missing, unexpected = model.load_state_dict(state["model"], strict=False)
+    missing = [k for k in missing if not k.startswith(REFINE_WEIGHTS)]  # a block being added keeps its identity init
+    if missing or unexpected:  # what strict loading would have refused
+        raise ValueError(f"--init {path}: its weights do not fit this network (missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]})")
 
 
 def loss_config(cfg: TrainConfig, ds) -> LossConfig:

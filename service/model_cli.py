@@ -132,6 +132,10 @@ def _add_network_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--line-of-sight", type=_on_off, default=False, metavar="on|off",
                    help="on: every voxel of the output grid samples the camera features at its own projection and "
                         "depth, for the decoder (docs/MODEL.md, \"Line of sight\"; not exportable yet); off (default)")
+    p.add_argument("--decoder-refine", type=_on_off, default=False, metavar="on|off",
+                   help="on: a residual 3x3x3 convolution in the decoder where it reaches the output grid's x-y "
+                        "resolution, so that output voxels see their neighbours (docs/MODEL.md, \"CAFI\"); it "
+                        "starts as the identity, so a fine-tune (--init) may add it; off (default)")
     p.add_argument("--backbone-width", type=positive_int, metavar="N",
                    help="the ResNet's base width (default: the preset's, tiny 16, paper 64); the encoder's cost "
                         "grows with it (docs/MODEL.md, \"Which lever matters\")")
@@ -218,6 +222,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                          depth_attention=args.depth_attention, depth_oracle=args.depth_oracle,
                          depth_prior=args.depth_prior, ground_gate=args.ground_gate, depth_space=args.depth_space,
                          ray_depth=args.ray_depth, line_of_sight=args.line_of_sight,
+                         decoder_refine=args.decoder_refine,
                          backbone_width=args.backbone_width, first_stride=args.first_stride,
                          head_activation=args.head_activation, query_downsample=args.query_downsample,
                          image_size=args.image_size, lovasz=args.lovasz,

@@ -42,12 +42,31 @@ class ResBlock3d(nn.Module):
         return self.relu(x + self.body(x))
 
 
+class RefineBlock3d(nn.Module):
+    """relu(x + BN(conv3×3×3(x))) on [B, C, Z, Y, X]: each voxel sees its neighbours at a resolution the
+    transposed convolutions reach without it (their kernel is their stride, so a child voxel reads its
+    parent cell alone). The batch norm's scale starts at 0, so on the ReLU output of an upsampling step
+    the block starts as the identity: a fine-tune (`train --init`) can add it to a trained decoder."""
+
+    def __init__(self, ch: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(ch, ch, 3, padding=1, bias=False)
+        self.norm = nn.BatchNorm3d(ch)
+        nn.init.zeros_(self.norm.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(x + self.norm(self.conv(x)))
+
+
 class CAFI(nn.Module):
     """(F_occ [B, C, Z', Y', X'], received [B, C_bev, Y', X'], mask [B, Y', X']) → voxel features
-    [B, C_out, Z, Y, X] at the output grid (upsampled by `scale` = (sz, sy, sx))."""
+    [B, C_out, Z, Y, X] at the output grid (upsampled by `scale` = (sz, sy, sx)). With `refine`, a
+    RefineBlock3d after the upsampling step that reaches the output's x-y resolution (tiny: at
+    Z/2 × Y × X, after the (2, 2, 2) step)."""
 
     def __init__(self, occ_channels: int, bev_channels: int, z_cells: int, scale: tuple[int, int, int],
-                 lift_channels: int = 16, fuse_channels: int = 32, out_channels: int = 16) -> None:
+                 lift_channels: int = 16, fuse_channels: int = 32, out_channels: int = 16,
+                 refine: bool = False) -> None:
         super().__init__()
         self.z_cells = z_cells
         height = torch.linspace(0.0, 1.0, z_cells).view(1, 1, z_cells, 1, 1)  # the height channel of the lift
@@ -57,12 +76,16 @@ class CAFI(nn.Module):
         self.fuse = ConvBlock3d(occ_channels + lift_channels, fuse_channels)
         self.res = ResBlock3d(fuse_channels)
         layers, ch = [], fuse_channels
+        self.refine_after, refine_ch = -1, fuse_channels  # index of the up layer the refine follows (-1: before all)
         for s in _factor_steps(scale):
             nxt = max(out_channels, ch // 2)
             layers += [nn.ConvTranspose3d(ch, nxt, kernel_size=s, stride=s, bias=False), nn.BatchNorm3d(nxt),
                        nn.ReLU(inplace=True)]
             ch = nxt
-        self.up = nn.Sequential(*layers)
+            if s[1] > 1 or s[2] > 1:  # the last step that upsamples y or x is the one that reaches their resolution
+                self.refine_after, refine_ch = len(layers) - 1, ch
+        self.up = nn.Sequential(*layers)  # the refine is not inside it: the up layers keep their checkpoint names
+        self.refine = RefineBlock3d(refine_ch) if refine else None
         self.out_channels = ch
 
     def forward(self, occ: torch.Tensor, received: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -70,7 +93,17 @@ class CAFI(nn.Module):
         bev = torch.cat([received, mask[:, None].to(occ.dtype)], 1)  # [B, C_bev + 1, Y, X]
         vol = torch.cat([bev[:, :, None].expand(-1, -1, Z, -1, -1), self.height.to(occ.dtype).expand(B, 1, Z, Y, X)], 1)
         x = self.fuse(torch.cat([occ, self.lift(vol)], 1))  # [B, fuse, Z', Y', X']
-        return self.up(self.res(x))  # [B, C_out, Z, Y, X]
+        return self.decode(self.res(x))  # [B, C_out, Z, Y, X]
+
+    def decode(self, x: torch.Tensor) -> torch.Tensor:
+        """The upsampling steps (and the refine block) from [B, fuse, Z', Y', X'] to [B, C_out, Z, Y, X]."""
+        if self.refine is not None and self.refine_after < 0:
+            x = self.refine(x)
+        for i, layer in enumerate(self.up):
+            x = layer(x)
+            if self.refine is not None and i == self.refine_after:
+                x = self.refine(x)  # tiny: [B, C_dec, Z/2, Y, X]
+        return x
 
 
 def _factor_steps(scale: tuple[int, int, int]) -> list[tuple[int, int, int]]:

@@ -70,6 +70,9 @@ class MCOPConfig:
     lift_channels: int = 16
     fuse_channels: int = 32
     decoder_channels: int = 16
+    # a residual 3 × 3 × 3 convolution in the decoder where it reaches the output's x-y resolution, so that
+    # output voxels see their neighbours there (cafi.py, RefineBlock3d); a fine-tune may add it
+    decoder_refine: bool = False
     head_hidden: int = 128
     # the occupancy head's hidden activation: the paper's softplus, or relu (onnxruntime fuses it into the
     # convolution before it) or silu, both cheaper on the CPU (softplus is a fifth of the fusion graph: docs/EXPORT.md)

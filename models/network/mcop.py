@@ -44,7 +44,7 @@ class MCOP(nn.Module):
         self.dmpg = DMPG(self.aar.out_channels, self.bev_geometry, cfg.dmpg)
         scale = (cfg.query_downsample[2], cfg.query_downsample[1], cfg.query_downsample[0])  # (z, y, x)
         self.cafi = CAFI(cfg.embed_dims, self.aar.out_channels, q.shape[2], scale, cfg.lift_channels,
-                         cfg.fuse_channels, cfg.decoder_channels)
+                         cfg.fuse_channels, cfg.decoder_channels, cfg.decoder_refine)
         self.los = LineOfSight(cfg.output_grid, cfg.embed_dims, self.cafi.out_channels) if cfg.line_of_sight else None
         self.head = OccupancyHead(self.cafi.out_channels, cfg.num_classes, cfg.head_hidden, cfg.head_activation)
         self.register_buffer("mean", torch.tensor(cfg.image_mean).view(1, 3, 1, 1) * 255.0, persistent=False)

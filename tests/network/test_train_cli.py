@@ -429,15 +429,19 @@ def test_train_from_a_checkpoint_with_init_and_with_height_weights(tiny_bench, t
     assert json.loads((first / "train.json").read_text())["height_weight"] is None
     r = train_steps(tiny_bench, tuned, 2, "--init", str(first / "model.pt"), "--lr", "1e-12", "--resume")
     assert r.returncode == 2 and "height_weights: True in the run, False now" in r.stderr
-    # the head's activation has no weights: a fine-tune may change it, and starts from the same weights
+    # the head's activation has no weights: a fine-tune may change it, and starts from the same weights; it
+    # may add the decoder's refine block, which starts as the identity (tests/network/test_decoder_refine.py)
     silu = tmp_path / "silu"
     r = train_steps(tiny_bench, silu, 1, "--init", str(first / "model.pt"), "--lr", "1e-12",
-                    "--head-activation", "silu")
+                    "--head-activation", "silu", "--decoder-refine", "on")
     assert r.returncode == 0, r.stderr
     end, _ = load_model(silu / "model.pt")
     assert end.cfg.head_activation == "silu" and isinstance(end.head.mlp[1], torch.nn.SiLU)
-    for (name, a), (_, b) in zip(start.named_parameters(), end.named_parameters()):
-        assert torch.allclose(a, b, atol=1e-6), name
+    assert end.cfg.decoder_refine and end.cafi.refine is not None
+    tuned_weights = dict(end.named_parameters())
+    for name, a in start.named_parameters():
+        assert torch.allclose(a, tuned_weights.pop(name), atol=1e-6), name
+    assert tuned_weights and all(k.startswith("cafi.refine.") for k in tuned_weights)
     # another network than the checkpoint's, or no checkpoint: refused before a run folder is made
     r = train_steps(tiny_bench, tmp_path / "other", 1, "--init", str(first / "model.pt"), "--compress", "avg")
     assert r.returncode == 2 and "holds another network" in r.stderr and "compress: 'aar' in" in r.stderr
