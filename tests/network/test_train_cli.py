@@ -410,6 +410,7 @@ def test_train_with_a_relu_head_keeps_it_in_the_checkpoint(tiny_bench, tmp_path)
     assert r.returncode == 2 and "--head-activation" in r.stderr
 
 
+@pytest.mark.slow  # 30–50 s of training; load_init itself is tested fast (test_decoder_refine.py)
 def test_train_from_a_checkpoint_with_init_and_with_height_weights(tiny_bench, tmp_path):
     first = tmp_path / "first"
     assert train_steps(tiny_bench, first, 1, "--seed", "3").returncode == 0
