@@ -169,9 +169,9 @@ def test_a_training_step_and_an_eval_run_on_the_fixture(nus, tmp_path):
 
 
 def test_the_demo_plays_a_nuscenes_swarm_through_real_daemons(nus, tmp_path):
-    from tests.service.test_daemon import free_port
+    from tests.service.test_daemon import free_ports
 
-    port, mav = free_port(), free_port(socket.SOCK_DGRAM)
+    port, mav = free_ports(2), free_ports(2, socket.SOCK_DGRAM)  # the demo's two daemons and autopilots
     zoo = Path(__file__).resolve().parents[2] / "models" / "zoo" / "tiny"
     r = subprocess.run([*CLI, "demo", "--data", str(nus), "--models", str(zoo), "--out", str(tmp_path / "demo"),
                         "--frames", "2", "--port", str(port), "--mavlink-port", str(mav), "--json",

@@ -41,6 +41,21 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+def free_ports(n: int, kind=socket.SOCK_STREAM) -> int:
+    """A first port with the next n − 1 free too: `mcop-edge demo` numbers its daemons' HTTP ports and its
+    autopilots' MAVLink ports from the one it is given (one free port alone let a daemon find the next taken)."""
+    for _ in range(50):
+        base = free_port(kind)
+        try:
+            for p in range(base, base + n):
+                with socket.socket(socket.AF_INET, kind) as s:
+                    s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+    raise AssertionError(f"no run of {n} free ports")
+
+
 def start_daemon(tmp: Path, uav_id: int, port: int, cameras, peers=(), mavlink=None, key=None,
                  **settings) -> subprocess.Popen:
     cfg = tmp / f"uav{uav_id}-{port}.toml"
@@ -292,7 +307,7 @@ def test_readiness_follows_the_mavlink_pose(val_bench, tmp_path):
 
 def test_demo_command_runs_a_swarm_and_cleans_up(val_bench, tmp_path):
     out = tmp_path / "demo"
-    port, mav = free_port(), free_port(socket.SOCK_DGRAM)
+    port, mav = free_ports(2), free_ports(2, socket.SOCK_DGRAM)
     r = subprocess.run(CLI + ["demo", "--data", val_bench["out"], "--models", MODELS, "--out", str(out), "--uavs", "2",
                               "--frames", "1", "--port", str(port), "--mavlink-port", str(mav), "--json",
                               str(tmp_path / "demo.json")], capture_output=True, text=True, timeout=300)

@@ -19,7 +19,7 @@ import pytest
 from mcop_edge.runtime.topdown import top_down
 from mcop_edge.service.demo import get, post_form, uav_frame
 
-from .test_daemon import CLI, free_port, start_daemon, stop
+from .test_daemon import CLI, free_port, free_ports, start_daemon, stop
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed "
@@ -49,24 +49,10 @@ def find(picture: np.ndarray, shot: np.ndarray) -> tuple[np.ndarray, float]:
     return window, float(np.abs(window.astype(int) - picture.astype(int)).mean())
 
 
-def free_ports(n: int) -> int:
-    """A first port with the next n − 1 free too (the demo numbers its daemons from it)."""
-    for _ in range(50):
-        base = free_port()
-        try:
-            for p in range(base, base + n):
-                with socket.socket() as s:
-                    s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-    raise AssertionError("no run of free ports")
-
-
 @needs_chromium
 def test_the_page_shows_the_latest_map_and_follows_the_next_frame(val_bench, tmp_path):
     bench = Path(val_bench["out"])
-    port, mav = free_ports(4), free_ports(4)
+    port, mav = free_ports(4), free_ports(4, socket.SOCK_DGRAM)
     demo = subprocess.Popen(CLI + ["demo", "--data", str(bench), "--frames", "1", "--out", str(tmp_path / "demo"),
                                    "--port", str(port), "--mavlink-port", str(mav), "--keep"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
