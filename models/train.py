@@ -202,13 +202,15 @@ def load_init(model: MCOP, path: str) -> None:
     the optimizer and schedule start anew."""
     state = read_checkpoint(path)
     diffs = network_diffs(state, model, path, allowed=INIT_MAY_CHANGE)
-    if config_from_dict(state["config"]).decoder_refine and not model.cfg.decoder_refine:
+    had_refine = config_from_dict(state["config"]).decoder_refine
+    if had_refine and not model.cfg.decoder_refine:
         diffs.append(f"decoder_refine: True in {path}, False now (a fine-tune may add the block, not drop it)")
     if diffs:
         raise ValueError(f"--init {path} holds another network than these flags build (" + "; ".join(diffs)
                          + "); pass the flags it was trained with")
     missing, unexpected = model.load_state_dict(state["model"], strict=False)
-    missing = [k for k in missing if not k.startswith(REFINE_WEIGHTS)]  # a block being added keeps its identity init
+    if model.cfg.decoder_refine and not had_refine:  # the block being added keeps its identity init
+        missing = [k for k in missing if not k.startswith(REFINE_WEIGHTS)]
     if missing or unexpected:  # what strict loading would have refused
         raise ValueError(f"--init {path}: its weights do not fit this network (missing {missing[:5]}, "
                          f"unexpected {unexpected[:5]})")

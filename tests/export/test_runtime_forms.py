@@ -117,59 +117,16 @@ def test_exported_encoder_of_a_first_stride_4_model_equals_the_reference(tmp_pat
     assert _rel(torch.from_numpy(occ), ref["occ_feat"][0]) < 1e-4
 
 
-def test_relu_and_silu_heads_export_without_softplus_and_equal_the_reference(tmp_path):
-    """`head_activation` relu or silu: the runtime form keeps the activation (no Log in the fusion
-    graph, where the softplus head has one), and onnxruntime computes the reference's logits for
-    all three heads."""
-    import onnx
+def _exported_fusion(model: MCOP, path) -> tuple[dict, float]:
+    """Export `model`'s fusion graph (its runtime form) to `path`, and run it in onnxruntime on random
+    inputs: (the export's operator check, {"nodes", "ops"}; its logits' relative error to the reference's)."""
     import onnxruntime as ort
 
     from mcop_edge.export.graphs import graph_io
     from mcop_edge.export.to_onnx import _export_graph
 
-    torch.manual_seed(0)
-    ops = {}
-    for activation in ("relu", "silu", "softplus"):
-        model = MCOP(network_config("tiny", head_activation=activation)).eval()
-        torch.nn.init.normal_(model.head.mlp[0].bias, std=1.0)  # hidden units on both sides of 0
-        path = tmp_path / f"fusion-{activation}.onnx"
-        io = graph_io(model)["fusion"]
-        _export_graph(runtime_form(model), "fusion", io, path, 17)
-        ops[activation] = {n.op_type for n in onnx.load(str(path)).graph.node}
-        occ_spec, received_spec, _ = io[0]
-        occ = torch.randn(occ_spec.shape)  # [C, Z', Y', X']
-        received = torch.randn(received_spec.shape)  # [C_bev, Y', X']
-        cells = (torch.rand(received_spec.shape[1:]) < 0.5).to(torch.uint8)
-        with torch.no_grad():
-            ref = model.fuse(occ[None], received[None], cells[None] > 0)[0]
-        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        logits = session.run(["logits"], {"occ_feat": occ.numpy(), "received": received.numpy(),
-                                          "received_mask": cells.numpy()})[0]
-        assert _rel(torch.from_numpy(logits), ref) < 1e-5, activation
-    assert "Relu" in ops["relu"] and not {"Log", "Softplus"} & ops["relu"], sorted(ops["relu"])
-    assert "Sigmoid" in ops["silu"] and not {"Log", "Softplus"} & ops["silu"], sorted(ops["silu"])
-    assert "Log" in ops["softplus"]  # (both have an Exp: the confidence's softmax)
-
-
-def test_the_decoder_refine_block_exports_and_equals_the_reference(tmp_path):
-    """`decoder_refine`: the fusion graph with the block trained away from the identity passes the export's
-    operator checks, and onnxruntime computes the reference's logits."""
-    import onnxruntime as ort
-
-    from mcop_edge.export.graphs import graph_io
-    from mcop_edge.export.to_onnx import _export_graph
-
-    torch.manual_seed(0)
-    convs = {}
-    for refine in (False, True):
-        model = MCOP(network_config("tiny", decoder_refine=refine, head_activation="silu")).eval()
-        path = tmp_path / f"fusion-{refine}.onnx"
-        io = graph_io(model)["fusion"]
-        if refine:
-            torch.nn.init.normal_(model.cafi.refine.norm.weight, std=1.0)  # the identity at init: move it
-        _export_graph(runtime_form(model), "fusion", io, path, 17)
-        convs[refine] = verify.check_graph(path)["ops"]["Conv"]
-    assert convs[True] == convs[False] + 1  # the block's convolution, its batch norm folded into it
+    io = graph_io(model)["fusion"]
+    _export_graph(runtime_form(model), "fusion", io, path, 17)
     occ_spec, received_spec, _ = io[0]
     occ, received = torch.randn(occ_spec.shape), torch.randn(received_spec.shape)  # [C, Z', Y', X'], [C_bev, Y', X']
     cells = (torch.rand(received_spec.shape[1:]) < 0.5).to(torch.uint8)
@@ -178,4 +135,36 @@ def test_the_decoder_refine_block_exports_and_equals_the_reference(tmp_path):
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     logits = session.run(["logits"], {"occ_feat": occ.numpy(), "received": received.numpy(),
                                       "received_mask": cells.numpy()})[0]
-    assert _rel(torch.from_numpy(logits), ref) < 1e-5
+    return verify.check_graph(path), _rel(torch.from_numpy(logits), ref)
+
+
+def test_relu_and_silu_heads_export_without_softplus_and_equal_the_reference(tmp_path):
+    """`head_activation` relu or silu: the runtime form keeps the activation (no Log in the fusion
+    graph, where the softplus head has one), and onnxruntime computes the reference's logits for
+    all three heads."""
+    torch.manual_seed(0)
+    ops = {}
+    for activation in ("relu", "silu", "softplus"):
+        model = MCOP(network_config("tiny", head_activation=activation)).eval()
+        torch.nn.init.normal_(model.head.mlp[0].bias, std=1.0)  # hidden units on both sides of 0
+        checked, err = _exported_fusion(model, tmp_path / f"fusion-{activation}.onnx")
+        ops[activation] = set(checked["ops"])
+        assert err < 1e-5, activation
+    assert "Relu" in ops["relu"] and not {"Log", "Softplus"} & ops["relu"], sorted(ops["relu"])
+    assert "Sigmoid" in ops["silu"] and not {"Log", "Softplus"} & ops["silu"], sorted(ops["silu"])
+    assert "Log" in ops["softplus"]  # (both have an Exp: the confidence's softmax)
+
+
+def test_the_decoder_refine_block_exports_and_equals_the_reference(tmp_path):
+    """`decoder_refine`: the fusion graph with the block trained away from the identity passes the export's
+    operator checks with one Conv more than without it, and onnxruntime computes the reference's logits."""
+    torch.manual_seed(0)
+    convs = {}
+    for refine in (False, True):
+        model = MCOP(network_config("tiny", decoder_refine=refine, head_activation="silu")).eval()
+        if refine:
+            torch.nn.init.normal_(model.cafi.refine.norm.weight, std=1.0)  # the identity at init: move it
+        checked, err = _exported_fusion(model, tmp_path / f"fusion-{refine}.onnx")
+        convs[refine] = checked["ops"]["Conv"]
+        assert err < 1e-5, refine
+    assert convs[True] == convs[False] + 1  # the block's convolution, its batch norm folded into it

@@ -100,3 +100,8 @@ def test_a_fine_tune_adds_the_block_to_a_trained_model_and_does_not_drop_it(tmp_
     torch.save(state, tmp_path / "damaged.pt")
     with pytest.raises(ValueError, match=r"do not fit this network \(missing \['cafi.fuse.0.weight'\]"):
         load_init(MCOP(micro(decoder_refine=True)), str(tmp_path / "damaged.pt"))
+    state = torch.load(tmp_path / "refined.pt", weights_only=True)
+    del state["model"]["cafi.refine.conv.weight"]  # a model trained with the block that lacks its weights
+    torch.save(state, tmp_path / "no-block.pt")
+    with pytest.raises(ValueError, match=r"missing \['cafi.refine.conv.weight'\]"):
+        load_init(MCOP(micro(decoder_refine=True, head_activation="silu")), str(tmp_path / "no-block.pt"))
