@@ -83,6 +83,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "compress": model.cfg.compress, "single_in_mask_camera": alone["in_mask_camera"],
         "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],
         "pillar_coverage": together["pillar_coverage"], "cv_bytes": together["cv_bytes"],
+        # each scene's confusion matrices of the three figures above (rows true, columns predicted)
+        "per_scene": {scene: {"single_in_mask_camera": alone["per_scene"][scene]["in_mask_camera"],
+                              "single_in_mask_swarm": alone["per_scene"][scene]["in_mask_swarm"],
+                              "collaborative_in_mask_swarm": together["per_scene"][scene]["in_mask_swarm"]}
+                      for scene in alone["per_scene"]},
         **({"errors_alone_in_mask_camera": alone["errors"]["in_mask_camera"],
             "errors_alone_in_mask_swarm": alone["errors"]["in_mask_swarm"],
             "errors_collaborative_in_mask_swarm": together["errors"]["in_mask_swarm"],
@@ -95,7 +100,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
 def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], progress: bool = True,
                       depth_oracle: bool = False) -> dict[str, dict]:
     """Every setting on the same frames of `ds` (fitted to the model), each frame's UAVs encoded once:
-    per setting, the occupancy metrics inside mask_camera and mask_swarm, the pillar coverage and
+    per setting, the occupancy metrics inside mask_camera and mask_swarm (and each scene's confusion
+    matrices in both, which `mcop-edge compare` resamples: scene_bootstrap.py), the pillar coverage and
     the bytes of every transmission (and, where the setting asks, where the errors lie, and the
     metrics per region of what the peers deliver: swarm_regions.py, by what the first collaborating
     setting transmitted, so that every setting is scored in the same regions). With `depth_oracle`,
@@ -106,6 +112,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
 
     dmpgs = {s.name: dmpg_variant(model, s.threshold, s.mode) for s in settings}
     metrics = {s.name: (OccupancyMetrics(), OccupancyMetrics(), PillarCoverage(), []) for s in settings}
+    per_scene = {s.name: {} for s in settings}  # scene → (OccupancyMetrics in mask_camera, in mask_swarm)
     depth = model.cfg.output_grid.shape[2]
     errors = {s.name: {m: ErrorStructure(depth) for m in s.errors} for s in settings}
     regions = {s.name: RegionMetrics() for s in settings if s.regions}
@@ -123,6 +130,8 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
             for s in order:
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
                 cam, swarm, coverage, sizes = metrics[s.name]
+                scene_cam, scene_swarm = per_scene[s.name].setdefault(scene, (OccupancyMetrics(),
+                                                                              OccupancyMetrics()))
                 for uavs, scored in swarms_of(s, f.num_uavs):
                     K = len(uavs)
                     out = model.exchange({k: v[:, uavs] for k, v in enc.items()}, world[:, uavs], altitude[:, uavs],
@@ -134,6 +143,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                     for k in scored:
                         u = uavs[k]
                         cam.update(labels[k], f.semantics[u], f.mask_camera[u])
+                        scene_cam.update(labels[k], f.semantics[u], f.mask_camera[u])
                         if "in_mask_camera" in s.errors:  # rays from its own cameras
                             errors[s.name]["in_mask_camera"].update(
                                 labels[k], f.semantics[u], f.mask_camera[u],
@@ -143,6 +153,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                                 labels[k], f.semantics[u], f.mask_swarm[u],
                                 camera_centres(f.cam_from_ego, f.world_from_ego, u, uavs), f.grid)
                         swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
+                        scene_swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
                         if s.regions:
                             requested, delivered = delivery[tuple(uavs)]
                             where = voxel_regions(f.mask_camera[u], f.mask_swarm[u], requested[k], delivered[k],
@@ -162,6 +173,8 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
             "setting": dataclasses.asdict(s), "dmpg_threshold": dmpgs[s.name].cfg.threshold,
             "dmpg_mode": dmpgs[s.name].cfg.mode, "in_mask_camera": cam.summary(), "in_mask_swarm": swarm.summary(),
             "pillar_coverage": coverage.summary(),
+            "per_scene": {scene: {"in_mask_camera": c.cm.tolist(), "in_mask_swarm": w.cm.tolist()}
+                          for scene, (c, w) in per_scene[s.name].items()},
             "cv_bytes": {"mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
                          "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}

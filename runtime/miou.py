@@ -33,9 +33,10 @@ def confusion_matrix(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None =
 
 
 def iou_per_class(cm: np.ndarray) -> np.ndarray:
-    """IoU float64 [C] = TP / (TP + FP + FN); NaN where a class is in neither prediction nor truth."""
-    tp = np.diag(cm).astype(np.float64)
-    denom = cm.sum(axis=0) + cm.sum(axis=1) - tp
+    """IoU float64 [..., C] = TP / (TP + FP + FN) of confusion matrices [..., C, C]; NaN where a class
+    is in neither prediction nor truth."""
+    tp = np.diagonal(cm, axis1=-2, axis2=-1).astype(np.float64)
+    denom = cm.sum(axis=-2) + cm.sum(axis=-1) - tp
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(denom > 0, tp / np.maximum(denom, 1), np.nan)
 

@@ -1,5 +1,6 @@
-"""`mcop-edge train`, `eval`, `calibrate` and `export`: the training side (the train extra, imported inside the
-handlers; `eval --models` runs the exported graphs without torch)."""
+"""`mcop-edge train`, `eval`, `compare`, `calibrate` and `export`: the training side (the train extra,
+imported inside the handlers; `eval --models` runs the exported graphs without torch, and `compare`
+reads eval JSONs with numpy alone)."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from .cli_util import (
 def add_parsers(sub) -> None:
     _add_train(sub)
     _add_eval(sub)
+    _add_compare(sub)
     _add_calibrate(sub)
     _add_export(sub)
 
@@ -360,6 +362,69 @@ def _print_regions(alone: dict, together: dict) -> None:
               + "   ".join(f"{pct(x)} → {pct(y)}" for x, y in ((a["miou"], t["miou"]),
                                                                (a["iou"]["building"], t["iou"]["building"]),
                                                                (a["iou"]["vehicle"], t["iou"]["vehicle"]))))
+
+
+def _add_compare(sub) -> None:
+    p = sub.add_parser("compare", help="the difference between two models' eval figures, with its spread over "
+                                       "the split's scenes (a paired bootstrap of `eval --json` files)",
+                       description="Each side is one or more `mcop-edge eval --checkpoint … --json` files on the "
+                                   "same split (several: seeds, compared by their mean). The split's scenes are "
+                                   "resampled with replacement, the same draws for both sides, and each figure "
+                                   "pooled again: the interval says how much the choice of scenes moves the "
+                                   "difference, not how much another seed would.")
+    p.add_argument("--base", nargs="+", required=True, metavar="JSON", help="the eval JSONs of the reference model")
+    p.add_argument("--other", nargs="+", required=True, metavar="JSON", help="the eval JSONs of the model compared")
+    p.add_argument("--resamples", type=positive_int, default=2000, help="bootstrap draws of the scenes (default 2000)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the draws' seed (default 0)")
+    p.add_argument("--level", type=_unit_float, default=0.95, help="the intervals' coverage (default 0.95)")
+    p.add_argument("--json", metavar="FILE")
+    p.set_defaults(func=cmd_compare)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from mcop_edge.models import scene_bootstrap as sb
+
+    if args.json:
+        check_writable_file(args.json)
+    sides = []
+    for paths in (args.base, args.other):
+        results = []
+        for path in paths:
+            try:
+                results.append(json.loads(Path(path).read_text()))
+            except OSError as e:
+                raise CliError(f"cannot read {path}: {e.strerror or e}") from None
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise CliError(f"{path} is not an eval JSON: {e}") from None
+            if not isinstance(results[-1], dict):
+                raise CliError(f"{path} is not an eval JSON: it holds a {type(results[-1]).__name__}")
+        sides.append(results)
+    if splits := {r.get("split") for side in sides for r in side} - {None}:
+        if len(splits) > 1:
+            raise CliError(f"the eval JSONs are of different splits: {', '.join(sorted(splits))}")
+    try:
+        r = sb.compare(sides[0], sides[1], list(args.base), list(args.other), resamples=args.resamples,
+                       seed=args.seed, level=args.level)
+    except sb.SceneBootstrapError as e:
+        raise CliError(str(e)) from None
+
+    def pt(v):
+        return "   n/a" if v is None else f"{v:6.2f}"
+
+    def span(iv):
+        return "      n/a       " if iv[0] is None else f"[{iv[0]:+6.2f}, {iv[1]:+6.2f}]"
+
+    print(f"{len(r['scenes'])} scenes, {r['resamples']} resamples, {100 * r['level']:.0f} % intervals over scenes; "
+          f"base: {len(args.base)} run(s), other: {len(args.other)} (each side's mean)")
+    print(f"  {'figure':34s} {'base':>6s} {'other':>6s} {'other − base':>12s}  {'interval':16s}  other higher")
+    for row in r["figures"]:
+        d, share = row["difference"], row["other_higher"]
+        print(f"  {row['figure']:34s} {pt(row['base'])} {pt(row['other'])} "
+              f"{'n/a' if d is None else f'{d:+.2f}':>12s}  {span(row['difference_interval'])}  "
+              f"{'n/a' if share is None else f'{100 * share:.0f} %':>6s}")
+    if args.json:
+        write_text(args.json, json.dumps(r, indent=1) + "\n")
+    return 0
 
 
 def _add_calibrate(sub) -> None:

@@ -45,6 +45,8 @@ def test_every_setting_equals_the_forward_run_on_its_own(tiny_bench):
                 swarm.update(labels[k], f.semantics[k], f.mask_swarm[k])
             sizes += [blob_bytes(int(c.sum()), 8, 32 * 32) for c in out["transmitted_cells"][0].numpy()]
         assert res[s]["in_mask_swarm"] == swarm.summary(), s
+        (scene, per_scene), = res[s]["per_scene"].items()  # one frame: its scene's matrices are the pooled ones
+        assert scene == keys[0][0] and per_scene["in_mask_swarm"] == swarm.cm.tolist(), s
         assert res[s]["cv_bytes"]["transmissions"] == len(sizes)
         assert res[s]["cv_bytes"]["mean"] == (float(np.mean(sizes)) if sizes else 0.0)
     assert res["together"]["cv_bytes"]["transmissions"] == 4 * 3 and res["together"]["cv_bytes"]["mean"] > 100
@@ -94,3 +96,16 @@ def test_a_setting_collects_errors_only_in_the_masks_it_names(tiny_bench):
     res = evaluate_settings(_model(), ds, ds.keys[:1], [Setting("together", errors=("in_mask_swarm",)),
                                                         Setting("plain")], progress=False)
     assert set(res["together"]["errors"]) == {"in_mask_swarm"} and "errors" not in res["plain"]
+
+
+def test_each_scene_keeps_its_own_matrices_and_they_sum_to_the_pooled_ones(tiny_bench):
+    ds = SynthDataset(tiny_bench["out"], split="train")
+    keys = [next(k for k in ds.keys if k[0] == scene) for scene in sorted({k[0] for k in ds.keys})]  # a frame each
+    assert len(keys) == 2
+    res = evaluate_settings(_model(), ds, keys, [Setting("alone", collaborate=False)], progress=False)["alone"]
+    assert sorted(res["per_scene"]) == [k[0] for k in keys]
+    for mask in ("in_mask_camera", "in_mask_swarm"):
+        total = sum(np.array(m[mask]) for m in res["per_scene"].values())
+        pooled = res[mask]["confusion"]  # {true: {predicted: voxels}}
+        assert total.tolist() == [list(row.values()) for row in pooled.values()], mask
+        assert all(np.array(m[mask]).sum() > 0 for m in res["per_scene"].values()), mask

@@ -52,6 +52,26 @@ def test_train_resume_and_eval(tiny_bench, tmp_path):
     full = json.loads((tmp_path / "full.json").read_text())
     assert full["dmpg_mode"] == "full" and full["dmpg_threshold"] == model.cfg.dmpg.threshold
     assert full["cv_bytes"]["mean"] > figures["cv_bytes"]["mean"]  # every cell, not just the requested ones
+    r = run("compare", "--base", str(tmp_path / "eval.json"), "--other", str(tmp_path / "full.json"),
+            "--resamples", "50", "--json", str(tmp_path / "compare.json"))
+    assert r.returncode == 0, r.stderr
+    assert "1 scenes, 50 resamples" in r.stdout and "mIoU, with peers, mask_swarm" in r.stdout
+    rows = {row["figure"]: row for row in json.loads((tmp_path / "compare.json").read_text())["figures"]}
+    peers, alone = rows["mIoU, with peers, mask_swarm"], rows["mIoU, alone, mask_camera"]
+    # one scene: every resample is the evaluated figure, and the alone figures do not depend on --select
+    assert peers["other"] == pytest.approx(100 * full["collaborative_in_mask_swarm"]["miou"], abs=1e-3)
+    assert peers["difference"] == pytest.approx(100 * (full["collaborative_in_mask_swarm"]["miou"]
+                                                       - figures["collaborative_in_mask_swarm"]["miou"]), abs=2e-3)
+    assert peers["difference_interval"] == [peers["difference"]] * 2
+    assert alone["difference"] == 0 and alone["base"] == pytest.approx(100 * figures["single_in_mask_camera"]["miou"],
+                                                                      abs=1e-3)
+    old = {k: v for k, v in figures.items() if k != "per_scene"}  # an eval JSON from before the matrices
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    (tmp_path / "bad.json").write_text("{not json")
+    for other, message in (("old.json", "no per-scene confusion matrices"), ("bad.json", "is not an eval JSON"),
+                           ("missing.json", "cannot read")):
+        r = run("compare", "--base", str(tmp_path / "eval.json"), "--other", str(tmp_path / other))
+        assert r.returncode == 2 and message in r.stderr, (other, r.stderr)
     r = run("eval", "--data", tiny_bench["out"], "--checkpoint", str(out / "model.pt"), "--split", "train",
             "--max-frames", "1", "--uavs", "2", "--every-ego", "--json", str(tmp_path / "pairs.json"), "--quiet")
     assert r.returncode == 0, r.stderr
