@@ -109,14 +109,16 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
             figures: tuple[Figure, ...] = DEFAULT_FIGURES, resamples: int = 2000, seed: int = 0,
             level: float = 0.95) -> dict:
     """Per figure: each group's mean over its runs on the evaluated scenes, its `level` interval over
-    resampled scenes, and the difference other − base with its interval over the same resamples and
-    the share of resamples in which other is higher. Every run must cover the same scenes."""
+    resampled scenes, the difference other − base with its interval over the same resamples and
+    the share of resamples in which other is higher, and each group's figure on each scene alone
+    (`per_scene`, in the order of `scenes`). Every run must cover the same scenes."""
     if not base or not other:
         raise SceneBootstrapError("compare needs at least one eval JSON on each side")
     if not 0 < level < 1:
         raise ValueError(f"level must be in (0, 1), got {level}")
     scenes, _ = scene_matrices(base[0], figures[0].setting, base_names[0])
     draws = resample_scenes(len(scenes), resamples, seed)
+    alone = np.arange(len(scenes))[:, None]  # [S, 1]: each scene on its own
     rows = []
     for fig in figures:
         b = group_values(base, base_names, fig, draws, scenes)  # [R]
@@ -128,7 +130,10 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
                      "base": _round(b[0]), "other": _round(o[0]), "difference": _round(diff[0]),
                      "base_interval": _interval(b, level), "other_interval": _interval(o, level),
                      "difference_interval": _interval(diff, level),
-                     "other_higher": round(float((diff[both] > 0).mean()), 4) if both.any() else None})
+                     "other_higher": round(float((diff[both] > 0).mean()), 4) if both.any() else None,
+                     "per_scene": {side: [_round(v) for v in group_values(runs, names, fig, alone, scenes)]
+                                   for side, runs, names in (("base", base, base_names),
+                                                             ("other", other, other_names))}})
     return {"scenes": scenes, "resamples": resamples, "seed": seed, "level": level,
             "base": base_names, "other": other_names, "figures": rows}
 

@@ -411,16 +411,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
     def pt(v):
         return "   n/a" if v is None else f"{v:6.2f}"
 
-    def span(iv):
-        return "      n/a       " if iv[0] is None else f"[{iv[0]:+6.2f}, {iv[1]:+6.2f}]"
+    def span(iv, sign=""):
+        return f"{'n/a':^16s}" if iv[0] is None else f"[{iv[0]:{sign}6.2f}, {iv[1]:{sign}6.2f}]"
 
     print(f"{len(r['scenes'])} scenes, {r['resamples']} resamples, {100 * r['level']:.0f} % intervals over scenes; "
           f"base: {len(args.base)} run(s), other: {len(args.other)} (each side's mean)")
-    print(f"  {'figure':34s} {'base':>6s} {'other':>6s} {'other − base':>12s}  {'interval':16s}  other higher")
+    print(f"  {'figure':34s} {'base':>6s} {'its interval':16s} {'other':>6s} {'other − base':>12s}  "
+          f"{'its interval':16s}  other higher")
     for row in r["figures"]:
         d, share = row["difference"], row["other_higher"]
-        print(f"  {row['figure']:34s} {pt(row['base'])} {pt(row['other'])} "
-              f"{'n/a' if d is None else f'{d:+.2f}':>12s}  {span(row['difference_interval'])}  "
+        print(f"  {row['figure']:34s} {pt(row['base'])} {span(row['base_interval'])} {pt(row['other'])} "
+              f"{'n/a' if d is None else f'{d:+.2f}':>12s}  {span(row['difference_interval'], '+')}  "
               f"{'n/a' if share is None else f'{100 * share:.0f} %':>6s}")
     if args.json:
         write_text(args.json, json.dumps(r, indent=1) + "\n")

@@ -67,6 +67,7 @@ def test_compare_gives_the_paired_difference_over_the_same_resamples():
     # aa: 75 − 75 = 0 (a quarter of the draws); ab, ba: 75 − 50; bb: 75 − 25
     assert row["difference_interval"] == (0.0, 50.0)
     assert row["other_higher"] == pytest.approx(0.75, abs=0.03)
+    assert row["per_scene"] == {"base": [75.0, 25.0], "other": [75.0, 75.0]}  # scenes a and b on their own
     road = next(f for f in r["figures"] if f["class"] == "road")
     assert road["difference"] is None and road["difference_interval"] == (None, None) and road["other_higher"] is None
 
