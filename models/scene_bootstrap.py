@@ -50,7 +50,8 @@ def scene_matrices(result: dict, setting: str, name: str = "eval JSON") -> tuple
     scenes = result.get("per_scene")
     if not isinstance(scenes, dict) or not scenes:
         raise SceneBootstrapError(f"{name} has no per-scene confusion matrices: write it again with "
-                                  "`mcop-edge eval --checkpoint … --json` (evaluations before 2026-12-25 lack them)")
+                                  "`mcop-edge eval --checkpoint … --json` (evaluations written before `compare` "
+                                  "existed lack them)")
     names = sorted(scenes)
     try:
         cms = np.array([scenes[s][setting] for s in names], dtype=np.int64)
