@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from mcop_edge.runtime.blob_size import blob_bytes
-from mcop_edge.runtime.miou import OccupancyMetrics
+from mcop_edge.runtime.miou import SceneMetrics, per_scene_json
 
 from .checkpoint import load_model
 from .coverage import PillarCoverage, pillar_classes
@@ -84,10 +84,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],
         "pillar_coverage": together["pillar_coverage"], "cv_bytes": together["cv_bytes"],
         # each scene's confusion matrices of the three figures above (rows true, columns predicted)
-        "per_scene": {scene: {"single_in_mask_camera": alone["per_scene"][scene]["in_mask_camera"],
-                              "single_in_mask_swarm": alone["per_scene"][scene]["in_mask_swarm"],
-                              "collaborative_in_mask_swarm": together["per_scene"][scene]["in_mask_swarm"]}
-                      for scene in alone["per_scene"]},
+        "per_scene": per_scene_json({name: {scene: m[mask] for scene, m in res[side]["per_scene"].items()}
+                                     for name, side, mask in (("single_in_mask_camera", "alone", "in_mask_camera"),
+                                                              ("single_in_mask_swarm", "alone", "in_mask_swarm"),
+                                                              ("collaborative_in_mask_swarm", "together",
+                                                               "in_mask_swarm"))}),
         **({"errors_alone_in_mask_camera": alone["errors"]["in_mask_camera"],
             "errors_alone_in_mask_swarm": alone["errors"]["in_mask_swarm"],
             "errors_collaborative_in_mask_swarm": together["errors"]["in_mask_swarm"],
@@ -111,8 +112,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
     from .network.wire import WireConfig
 
     dmpgs = {s.name: dmpg_variant(model, s.threshold, s.mode) for s in settings}
-    metrics = {s.name: (OccupancyMetrics(), OccupancyMetrics(), PillarCoverage(), []) for s in settings}
-    per_scene = {s.name: {} for s in settings}  # scene → (OccupancyMetrics in mask_camera, in mask_swarm)
+    metrics = {s.name: (SceneMetrics(), SceneMetrics(), PillarCoverage(), []) for s in settings}
     depth = model.cfg.output_grid.shape[2]
     errors = {s.name: {m: ErrorStructure(depth) for m in s.errors} for s in settings}
     regions = {s.name: RegionMetrics() for s in settings if s.regions}
@@ -130,8 +130,6 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
             for s in order:
                 wire = None if s.budget is None else WireConfig(0.0, 0.0, 0.0, budget=s.budget)
                 cam, swarm, coverage, sizes = metrics[s.name]
-                scene_cam, scene_swarm = per_scene[s.name].setdefault(scene, (OccupancyMetrics(),
-                                                                              OccupancyMetrics()))
                 for uavs, scored in swarms_of(s, f.num_uavs):
                     K = len(uavs)
                     out = model.exchange({k: v[:, uavs] for k, v in enc.items()}, world[:, uavs], altitude[:, uavs],
@@ -142,8 +140,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                     cells = out["transmitted_cells"][0].numpy()  # [K·(K-1), Y', X'], ego-major
                     for k in scored:
                         u = uavs[k]
-                        cam.update(labels[k], f.semantics[u], f.mask_camera[u])
-                        scene_cam.update(labels[k], f.semantics[u], f.mask_camera[u])
+                        cam.update(scene, labels[k], f.semantics[u], f.mask_camera[u])
                         if "in_mask_camera" in s.errors:  # rays from its own cameras
                             errors[s.name]["in_mask_camera"].update(
                                 labels[k], f.semantics[u], f.mask_camera[u],
@@ -152,8 +149,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
                             errors[s.name]["in_mask_swarm"].update(
                                 labels[k], f.semantics[u], f.mask_swarm[u],
                                 camera_centres(f.cam_from_ego, f.world_from_ego, u, uavs), f.grid)
-                        swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
-                        scene_swarm.update(labels[k], f.semantics[u], f.mask_swarm[u])
+                        swarm.update(scene, labels[k], f.semantics[u], f.mask_swarm[u])
                         if s.regions:
                             requested, delivered = delivery[tuple(uavs)]
                             where = voxel_regions(f.mask_camera[u], f.mask_swarm[u], requested[k], delivered[k],
@@ -171,10 +167,10 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
         arr = np.array(sizes or [0])
         results[s.name] = {
             "setting": dataclasses.asdict(s), "dmpg_threshold": dmpgs[s.name].cfg.threshold,
-            "dmpg_mode": dmpgs[s.name].cfg.mode, "in_mask_camera": cam.summary(), "in_mask_swarm": swarm.summary(),
+            "dmpg_mode": dmpgs[s.name].cfg.mode, "in_mask_camera": cam.pooled().summary(),
+            "in_mask_swarm": swarm.pooled().summary(),
             "pillar_coverage": coverage.summary(),
-            "per_scene": {scene: {"in_mask_camera": c.cm.tolist(), "in_mask_swarm": w.cm.tolist()}
-                          for scene, (c, w) in per_scene[s.name].items()},
+            "per_scene": per_scene_json({"in_mask_camera": cam.confusions(), "in_mask_swarm": swarm.confusions()}),
             "cv_bytes": {"mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
                          "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}

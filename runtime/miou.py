@@ -107,3 +107,33 @@ class OccupancyMetrics:
             "confusion": {CLASS_NAMES[t]: {CLASS_NAMES[p]: int(self.cm[t, p]) for p in range(self.num_classes)}
                           for t in range(self.num_classes)},
         }
+
+
+class SceneMetrics:
+    """An OccupancyMetrics per scene: pooled, the figures over every frame; per scene, what
+    `mcop-edge compare` resamples (models/scene_bootstrap.py)."""
+
+    def __init__(self, num_classes: int = NUM_CLASSES) -> None:
+        self.num_classes = num_classes
+        self.by_scene: dict[str, OccupancyMetrics] = {}
+
+    def update(self, scene: str, pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> None:
+        self.by_scene.setdefault(scene, OccupancyMetrics(self.num_classes)).update(pred, gt, mask)
+
+    def pooled(self) -> OccupancyMetrics:
+        """Every scene's frames in one OccupancyMetrics."""
+        total = OccupancyMetrics(self.num_classes)
+        for m in self.by_scene.values():
+            total.cm += m.cm
+            total.frames += m.frames
+        return total
+
+    def confusions(self) -> dict[str, list[list[int]]]:
+        """{scene: the [C, C] counts as lists}, rows true, columns predicted."""
+        return {scene: m.cm.tolist() for scene, m in self.by_scene.items()}
+
+
+def per_scene_json(figures: dict[str, dict[str, list[list[int]]]]) -> dict[str, dict[str, list[list[int]]]]:
+    """{figure: {scene: counts}} → {scene: {figure: counts}}, an eval JSON's `per_scene`."""
+    scenes = dict.fromkeys(s for by_scene in figures.values() for s in by_scene)
+    return {s: {name: by_scene[s] for name, by_scene in figures.items() if s in by_scene} for s in scenes}

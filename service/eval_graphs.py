@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from mcop_edge.runtime.engine import Engine, EngineOptions
-from mcop_edge.runtime.miou import OccupancyMetrics
+from mcop_edge.runtime.miou import SceneMetrics, per_scene_json
 from mcop_edge.runtime.pipeline import predict_swarm
 
 from .profile_input import InputError
@@ -59,7 +59,7 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
 
     engine = Engine(models, EngineOptions(providers=providers, openvino_precision=openvino_precision))
     keys, load = _dataset_frames(Path(data), split, max_frames, engine)
-    alone_cam, alone_swarm, collab = OccupancyMetrics(), OccupancyMetrics(), OccupancyMetrics()
+    alone_cam, alone_swarm, collab = SceneMetrics(), SceneMetrics(), SceneMetrics()
     bytes_sent: list[int] = []
     start = time.perf_counter()
     for scene, frame in tqdm(keys, desc="eval", unit="frame", disable=not progress):
@@ -72,13 +72,18 @@ def evaluate_graphs(models: str, data: str, split: str = "val", max_frames: int 
                                  byte_budget=byte_budget, lost=lost)
         bytes_sent += [int(b) for got in together for b in got["blob_bytes"]]
         for k in range(uavs):
-            alone_cam.update(alone[k]["labels"], f["semantics"][k], f["mask_camera"][k])
-            alone_swarm.update(alone[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
-            collab.update(together[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
+            alone_cam.update(scene, alone[k]["labels"], f["semantics"][k], f["mask_camera"][k])
+            alone_swarm.update(scene, alone[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
+            collab.update(scene, together[k]["labels"], f["semantics"][k], f["mask_swarm"][k])
     return {"models": models, "split": split, "frames": len(keys), "providers": engine.providers,
             "openvino_precision": openvino_precision if "OpenVINOExecutionProvider" in engine.providers else None,
-            "single_in_mask_camera": alone_cam.summary(), "single_in_mask_swarm": alone_swarm.summary(),
-            "collaborative_in_mask_swarm": collab.summary(),
+            "single_in_mask_camera": alone_cam.pooled().summary(),
+            "single_in_mask_swarm": alone_swarm.pooled().summary(),
+            "collaborative_in_mask_swarm": collab.pooled().summary(),
+            # each scene's confusion matrices of the three figures (for `mcop-edge compare`)
+            "per_scene": per_scene_json({"single_in_mask_camera": alone_cam.confusions(),
+                                         "single_in_mask_swarm": alone_swarm.confusions(),
+                                         "collaborative_in_mask_swarm": collab.confusions()}),
             "link": {"value_dtype": value_dtype, "byte_budget": byte_budget, "drop": drop, "seed": seed},
             "blob_bytes": {"mean": float(np.mean(bytes_sent)) if bytes_sent else 0.0,
                            "max": int(max(bytes_sent, default=0)), "received": len(bytes_sent)},

@@ -8,10 +8,12 @@ import pytest
 from mcop_edge.runtime.classes import FREE
 from mcop_edge.runtime.miou import (
     OccupancyMetrics,
+    SceneMetrics,
     confusion_matrix,
     geometric_iou,
     iou_per_class,
     mean_iou,
+    per_scene_json,
     precision_recall,
 )
 
@@ -126,3 +128,21 @@ def test_summary_has_the_confusion_matrix_by_name_truth_then_prediction():
 def test_bad_inputs_raise_clear_errors(pred, gt, mask, msg):
     with pytest.raises(ValueError, match=msg):
         confusion_matrix(pred, gt, mask)
+
+
+def test_scene_metrics_pool_their_scenes_and_keep_each_one():
+    rng = np.random.default_rng(0)
+    frames = [(s, rng.integers(0, 7, (4, 4, 2)), rng.integers(0, 7, (4, 4, 2))) for s in ("b", "a", "b")]
+    by_scene, pooled = SceneMetrics(), OccupancyMetrics()
+    for scene, pred, gt in frames:
+        by_scene.update(scene, pred, gt)
+        pooled.update(pred, gt)
+    assert by_scene.pooled().summary() == pooled.summary() and by_scene.pooled().frames == 3
+    counts = by_scene.confusions()
+    assert list(counts) == ["b", "a"]  # in the order first seen
+    assert counts["a"] == confusion_matrix(frames[1][1], frames[1][2]).tolist()
+    assert counts["b"] == (confusion_matrix(frames[0][1], frames[0][2])
+                           + confusion_matrix(frames[2][1], frames[2][2])).tolist()
+    assert per_scene_json({"x": counts, "y": {"a": [[1]]}}) == {"b": {"x": counts["b"]},
+                                                                "a": {"x": counts["a"], "y": [[1]]}}
+    assert SceneMetrics().pooled().summary()["miou"] is None  # nothing seen: no figure, not an error

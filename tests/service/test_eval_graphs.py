@@ -25,6 +25,14 @@ def test_graphs_score_what_the_checkpoint_scores(val_bench, tmp_path):
     for key in KEYS:
         a, b = runs["graphs"][key]["miou"], runs["torch"][key]["miou"]
         assert abs(a - b) < 1e-3, (key, a, b)
+    # both write each scene's matrices, so `compare` pairs a graph evaluation with a checkpoint's
+    assert list(runs["graphs"]["per_scene"]) == list(runs["torch"]["per_scene"]) == ["scene_0008"]
+    r = subprocess.run([*CLI[:-1], "compare", "--base", str(tmp_path / "torch.json"), "--other",
+                        str(tmp_path / "graphs.json"), "--resamples", "20", "--json", str(tmp_path / "pair.json")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((tmp_path / "pair.json").read_text())["figures"]
+    assert len(rows) == 9 and all(row["difference"] is None or abs(row["difference"]) < 0.1 for row in rows)
 
 
 def test_modes_refuse_each_others_flags(val_bench):
