@@ -7,8 +7,8 @@ spread of their difference (a paired bootstrap). With several runs per model (se
 resample's figure is their mean, so the seeds' mean is compared; the interval is over scenes only,
 not over seeds.
 
-`mcop-edge eval --checkpoint … --json` writes the matrices (`per_scene`); `mcop-edge compare` reads
-them. Pure numpy, no torch.
+`mcop-edge eval … --json` (of a checkpoint or of exported graphs) writes the matrices
+(`per_scene`); `mcop-edge compare` reads them. Pure numpy, no torch.
 """
 
 from __future__ import annotations
@@ -46,11 +46,11 @@ class SceneBootstrapError(ValueError):
 
 def scene_matrices(result: dict, setting: str, name: str = "eval JSON") -> tuple[list[str], np.ndarray]:
     """The scenes (sorted) and their confusion matrices int64 [S, C, C] of one setting of an eval
-    result (`mcop-edge eval --checkpoint … --json`)."""
+    result (`mcop-edge eval … --json`)."""
     scenes = result.get("per_scene")
     if not isinstance(scenes, dict) or not scenes:
         raise SceneBootstrapError(f"{name} has no per-scene confusion matrices: write it again with "
-                                  "`mcop-edge eval --checkpoint … --json` (evaluations written before `compare` "
+                                  "`mcop-edge eval … --json` (evaluations written before `compare` "
                                   "existed lack them)")
     names = sorted(scenes)
     try:

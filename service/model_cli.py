@@ -367,7 +367,7 @@ def _print_regions(alone: dict, together: dict) -> None:
 def _add_compare(sub) -> None:
     p = sub.add_parser("compare", help="the difference between two models' eval figures, with its spread over "
                                        "the split's scenes (a paired bootstrap of `eval --json` files)",
-                       description="Each side is one or more `mcop-edge eval --checkpoint … --json` files on the "
+                       description="Each side is one or more `mcop-edge eval … --json` files on the "
                                    "same split (several: seeds, compared by their mean). The split's scenes are "
                                    "resampled with replacement, the same draws for both sides, and each figure "
                                    "pooled again: the interval says how much the choice of scenes moves the "
