@@ -84,11 +84,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
         "single_in_mask_swarm": alone["in_mask_swarm"], "collaborative_in_mask_swarm": together["in_mask_swarm"],
         "pillar_coverage": together["pillar_coverage"], "cv_bytes": together["cv_bytes"],
         # each scene's confusion matrices of the three figures above (rows true, columns predicted)
-        "per_scene": per_scene_json({name: {scene: m[mask] for scene, m in res[side]["per_scene"].items()}
-                                     for name, side, mask in (("single_in_mask_camera", "alone", "in_mask_camera"),
-                                                              ("single_in_mask_swarm", "alone", "in_mask_swarm"),
-                                                              ("collaborative_in_mask_swarm", "together",
-                                                               "in_mask_swarm"))}),
+        "per_scene": per_scene_json({"single_in_mask_camera": alone["per_scene"]["in_mask_camera"],
+                                     "single_in_mask_swarm": alone["per_scene"]["in_mask_swarm"],
+                                     "collaborative_in_mask_swarm": together["per_scene"]["in_mask_swarm"]}),
         **({"errors_alone_in_mask_camera": alone["errors"]["in_mask_camera"],
             "errors_alone_in_mask_swarm": alone["errors"]["in_mask_swarm"],
             "errors_collaborative_in_mask_swarm": together["errors"]["in_mask_swarm"],
@@ -170,7 +168,7 @@ def evaluate_settings(model: MCOP, ds, keys: list, settings: list[Setting], prog
             "dmpg_mode": dmpgs[s.name].cfg.mode, "in_mask_camera": cam.pooled().summary(),
             "in_mask_swarm": swarm.pooled().summary(),
             "pillar_coverage": coverage.summary(),
-            "per_scene": per_scene_json({"in_mask_camera": cam.confusions(), "in_mask_swarm": swarm.confusions()}),
+            "per_scene": {"in_mask_camera": cam.confusions(), "in_mask_swarm": swarm.confusions()},  # {scene: [C, C]}
             "cv_bytes": {"mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
                          "mean_MB": float(arr.mean() / 1e6), "mean_KiB": float(arr.mean() / 1024),
                          "full_grid_bytes": blob_bytes(grid_cells, C, grid_cells), "transmissions": len(sizes)}}

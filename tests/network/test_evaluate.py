@@ -45,8 +45,8 @@ def test_every_setting_equals_the_forward_run_on_its_own(tiny_bench):
                 swarm.update(labels[k], f.semantics[k], f.mask_swarm[k])
             sizes += [blob_bytes(int(c.sum()), 8, 32 * 32) for c in out["transmitted_cells"][0].numpy()]
         assert res[s]["in_mask_swarm"] == swarm.summary(), s
-        (scene, per_scene), = res[s]["per_scene"].items()  # one frame: its scene's matrices are the pooled ones
-        assert scene == keys[0][0] and per_scene["in_mask_swarm"] == swarm.cm.tolist(), s
+        (scene, counts), = res[s]["per_scene"]["in_mask_swarm"].items()  # one frame: its scene's are the pooled
+        assert scene == keys[0][0] and counts == swarm.cm.tolist(), s
         assert res[s]["cv_bytes"]["transmissions"] == len(sizes)
         assert res[s]["cv_bytes"]["mean"] == (float(np.mean(sizes)) if sizes else 0.0)
     assert res["together"]["cv_bytes"]["transmissions"] == 4 * 3 and res["together"]["cv_bytes"]["mean"] > 100
@@ -103,9 +103,9 @@ def test_each_scene_keeps_its_own_matrices_and_they_sum_to_the_pooled_ones(tiny_
     keys = [next(k for k in ds.keys if k[0] == scene) for scene in sorted({k[0] for k in ds.keys})]  # a frame each
     assert len(keys) == 2
     res = evaluate_settings(_model(), ds, keys, [Setting("alone", collaborate=False)], progress=False)["alone"]
-    assert sorted(res["per_scene"]) == [k[0] for k in keys]
     for mask in ("in_mask_camera", "in_mask_swarm"):
-        total = sum(np.array(m[mask]) for m in res["per_scene"].values())
+        by_scene = res["per_scene"][mask]  # {scene: [C, C]}
+        assert sorted(by_scene) == [k[0] for k in keys], mask
         pooled = res[mask]["confusion"]  # {true: {predicted: voxels}}
-        assert total.tolist() == [list(row.values()) for row in pooled.values()], mask
-        assert all(np.array(m[mask]).sum() > 0 for m in res["per_scene"].values()), mask
+        assert sum(np.array(m) for m in by_scene.values()).tolist() == [list(r.values()) for r in pooled.values()]
+        assert all(np.array(m).sum() > 0 for m in by_scene.values()), mask
