@@ -117,6 +117,10 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
         raise SceneBootstrapError("compare needs at least one eval JSON on each side")
     if not 0 < level < 1:
         raise ValueError(f"level must be in (0, 1), got {level}")
+    frames = {name: r.get("frames") for r, name in zip(base + other, base_names + other_names)}
+    if len(set(frames.values())) > 1:  # the same scenes, but not the same frames of them (eval --max-frames)
+        raise SceneBootstrapError("the eval JSONs scored different numbers of frames: "
+                                  + ", ".join(f"{name} {n}" for name, n in frames.items()))
     scenes, _ = scene_matrices(base[0], figures[0].setting, base_names[0])
     draws = resample_scenes(len(scenes), resamples, seed)
     alone = np.arange(len(scenes))[:, None]  # [S, 1]: each scene on its own

@@ -85,6 +85,8 @@ def test_compare_refuses_what_it_cannot_pair():
         compare([{"split": "val"}], [OTHER], ["old.json"], ["o"])
     with pytest.raises(SceneBootstrapError, match="other scenes"):
         compare([BASE], [_result(a=_cm(1, 1, 1), c=_cm(1, 1, 1))], ["b"], ["c.json"])
+    with pytest.raises(SceneBootstrapError, match="different numbers of frames: b 10, c.json 4"):
+        compare([{**BASE, "frames": 10}], [{**OTHER, "frames": 4}], ["b"], ["c.json"])
     with pytest.raises(SceneBootstrapError, match="square count matrices"):
         scene_matrices(_result(a=[[1, 2], [3, 4]]), WITH_PEERS)
     with pytest.raises(SceneBootstrapError, match="no readable"):
