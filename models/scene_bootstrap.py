@@ -4,8 +4,8 @@ A split has few scenes (the tiny benchmark's validation split: 5 towns), and a f
 pooled from their confusion matrices. Resampling the scenes with replacement and pooling again
 gives the spread the choice of scenes makes; resampling the same scenes for both models gives the
 spread of their difference (a paired bootstrap). With several runs per model (seeds), each
-resample's figure is their mean, so the seeds' mean is compared; the interval is over scenes only,
-not over seeds.
+resample's figure is their mean, so the seeds' mean is compared, and a second interval draws the
+runs with replacement too, on every scene draw: the seeds' spread joined to the scenes'.
 
 `mcop-edge eval … --json` (of a checkpoint or of exported graphs) writes the matrices
 (`per_scene`); `mcop-edge compare` reads them. Pure numpy, no torch.
@@ -84,9 +84,9 @@ def figure_values(cms: np.ndarray, draws: np.ndarray, figure: Figure) -> np.ndar
     return np.where(seen.any(1), 100 * np.where(seen, sem, 0).sum(1) / np.maximum(seen.sum(1), 1), np.nan)
 
 
-def group_values(results: list[dict], names: list[str], figure: Figure, draws: np.ndarray,
-                 scenes: list[str]) -> np.ndarray:
-    """The mean over a group's runs (seeds) of the figure on each resample: [R]."""
+def run_values(results: list[dict], names: list[str], figure: Figure, draws: np.ndarray,
+               scenes: list[str]) -> np.ndarray:
+    """The figure of each of a group's runs (seeds) on each resample: [n, R]."""
     values = []
     for result, name in zip(results, names):
         own, cms = scene_matrices(result, figure.setting, name)
@@ -94,7 +94,16 @@ def group_values(results: list[dict], names: list[str], figure: Figure, draws: n
             raise SceneBootstrapError(f"{name} was evaluated on other scenes than {names[0]}: "
                                       f"{', '.join(own)} against {', '.join(scenes)}")
         values.append(figure_values(cms, draws, figure))
-    return np.mean(values, axis=0)
+    return np.stack(values)
+
+
+def resample_runs(values: np.ndarray, seed: int) -> np.ndarray:
+    """values [n, R] of n runs: on each resample, the mean of n runs drawn with replacement [R], so
+    that the seeds' spread joins the scenes'. The first resample takes every run once."""
+    n, R = values.shape
+    pick = np.random.default_rng(seed).integers(0, n, size=(R, n))
+    pick[0] = np.arange(n)
+    return values[pick, np.arange(R)[:, None]].mean(1)  # [R]
 
 
 def _interval(values: np.ndarray, level: float) -> tuple[float | None, float | None]:
@@ -112,7 +121,9 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
     """Per figure: each group's mean over its runs on the evaluated scenes, its `level` interval over
     resampled scenes, the difference other − base with its interval over the same resamples and
     the share of resamples in which other is higher, and each group's figure on each scene alone
-    (`per_scene`, in the order of `scenes`). Every run must cover the same scenes."""
+    (`per_scene`, in the order of `scenes`). Where a side has several runs, also the difference's
+    interval and share when each side's runs are drawn with replacement on every scene draw
+    (`…_with_runs`): the seeds' spread and the scenes' together. Every run must cover the same scenes."""
     if not base or not other:
         raise SceneBootstrapError("compare needs at least one eval JSON on each side")
     if not 0 < level < 1:
@@ -124,23 +135,33 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
     scenes, _ = scene_matrices(base[0], figures[0].setting, base_names[0])
     draws = resample_scenes(len(scenes), resamples, seed)
     alone = np.arange(len(scenes))[:, None]  # [S, 1]: each scene on its own
+    with_runs = len(base) > 1 or len(other) > 1  # then the runs are resampled too, for a second interval
     rows = []
     for fig in figures:
-        b = group_values(base, base_names, fig, draws, scenes)  # [R]
-        o = group_values(other, other_names, fig, draws, scenes)
+        b_runs = run_values(base, base_names, fig, draws, scenes)  # [n_base, R]
+        o_runs = run_values(other, other_names, fig, draws, scenes)
+        b, o = b_runs.mean(0), o_runs.mean(0)  # [R]
         diff = o - b
-        both = np.isfinite(diff)
-        rows.append({"figure": fig.label, "setting": fig.setting,
-                     "class": None if fig.class_id is None else CLASS_NAMES[fig.class_id],
-                     "base": _round(b[0]), "other": _round(o[0]), "difference": _round(diff[0]),
-                     "base_interval": _interval(b, level), "other_interval": _interval(o, level),
-                     "difference_interval": _interval(diff, level),
-                     "other_higher": round(float((diff[both] > 0).mean()), 4) if both.any() else None,
-                     "per_scene": {side: [_round(v) for v in group_values(runs, names, fig, alone, scenes)]
-                                   for side, runs, names in (("base", base, base_names),
-                                                             ("other", other, other_names))}})
+        row = {"figure": fig.label, "setting": fig.setting,
+               "class": None if fig.class_id is None else CLASS_NAMES[fig.class_id],
+               "base": _round(b[0]), "other": _round(o[0]), "difference": _round(diff[0]),
+               "base_interval": _interval(b, level), "other_interval": _interval(o, level),
+               "difference_interval": _interval(diff, level), "other_higher": _share_higher(diff),
+               "per_scene": {side: [_round(v) for v in run_values(runs, names, fig, alone, scenes).mean(0)]
+                             for side, runs, names in (("base", base, base_names), ("other", other, other_names))}}
+        if with_runs:  # the same scene draws, and each side's runs drawn with replacement on each
+            diff_runs = resample_runs(o_runs, seed + 2) - resample_runs(b_runs, seed + 1)
+            row |= {"difference_interval_with_runs": _interval(diff_runs, level),
+                    "other_higher_with_runs": _share_higher(diff_runs)}
+        rows.append(row)
     return {"scenes": scenes, "resamples": resamples, "seed": seed, "level": level,
-            "base": base_names, "other": other_names, "figures": rows}
+            "base": base_names, "other": other_names, "runs_resampled": with_runs, "figures": rows}
+
+
+def _share_higher(diff: np.ndarray) -> float | None:
+    """The share of the resamples, where the difference is defined, in which it is positive."""
+    both = np.isfinite(diff)
+    return round(float((diff[both] > 0).mean()), 4) if both.any() else None
 
 
 def _round(x: float) -> float | None:

@@ -414,15 +414,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     def span(iv, sign=""):
         return f"{'n/a':^16s}" if iv[0] is None else f"[{iv[0]:{sign}6.2f}, {iv[1]:{sign}6.2f}]"
 
+    def pct(share):
+        return f"{'n/a' if share is None else f'{100 * share:.0f} %':>6s}"
+
+    runs = r["runs_resampled"]
     print(f"{len(r['scenes'])} scenes, {r['resamples']} resamples, {100 * r['level']:.0f} % intervals over scenes; "
-          f"base: {len(args.base)} run(s), other: {len(args.other)} (each side's mean)")
+          f"base: {len(args.base)} run(s), other: {len(args.other)} (each side's mean)"
+          + ("; last columns: the runs drawn with replacement too (seeds and scenes)" if runs else ""))
     print(f"  {'figure':34s} {'base':>6s} {'its interval':16s} {'other':>6s} {'other − base':>12s}  "
-          f"{'its interval':16s}  other higher")
+          f"{'its interval':16s}  higher" + (f"  {'with runs':16s}  higher" if runs else ""))
     for row in r["figures"]:
-        d, share = row["difference"], row["other_higher"]
+        d = row["difference"]
         print(f"  {row['figure']:34s} {pt(row['base'])} {span(row['base_interval'])} {pt(row['other'])} "
               f"{'n/a' if d is None else f'{d:+.2f}':>12s}  {span(row['difference_interval'], '+')}  "
-              f"{'n/a' if share is None else f'{100 * share:.0f} %':>6s}")
+              f"{pct(row['other_higher'])}"
+              + (f"  {span(row['difference_interval_with_runs'], '+')}  {pct(row['other_higher_with_runs'])}"
+                 if runs else ""))
     if args.json:
         write_text(args.json, json.dumps(r, indent=1) + "\n")
     return 0

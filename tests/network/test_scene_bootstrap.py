@@ -74,10 +74,17 @@ def test_compare_gives_the_paired_difference_over_the_same_resamples():
     same = compare([BASE], [BASE], ["x"], ["y"], resamples=200)
     assert all(f["difference"] in (0.0, None) and f["other_higher"] in (0.0, None) for f in same["figures"])
 
+    assert not r["runs_resampled"] and "difference_interval_with_runs" not in row  # one run a side
+
     # two runs on one side: each resample's figure is their mean (50 and 75 on ab)
-    mixed = compare([BASE, OTHER], [OTHER], ["s0", "s1"], ["o"], resamples=500)
+    mixed = compare([BASE, OTHER], [OTHER], ["s0", "s1"], ["o"], resamples=4000)
     row = next(f for f in mixed["figures"] if f["setting"] == WITH_PEERS and f["class"] == "vehicle")
-    assert row["base"] == 62.5 and row["difference"] == 12.5
+    assert row["base"] == 62.5 and row["difference"] == 12.5 and mixed["runs_resampled"]
+    assert row["difference_interval"] == (0.0, 25.0)  # aa 0, ab 12.5, bb (25 + 75) / 2 → 25
+    # the runs drawn too: base's mean is of (BASE, BASE), (BASE, OTHER) or (OTHER, OTHER), so on bb
+    # the difference is 50, 25 or 0, and on ab 25, 12.5 or 0
+    assert row["difference_interval_with_runs"] == (0.0, 50.0)
+    assert row["other_higher_with_runs"] == pytest.approx(1 - 1 / 4 - 3 / 4 * 1 / 4, abs=0.03)  # aa, or OTHER twice
 
 
 def test_compare_refuses_what_it_cannot_pair():
