@@ -76,25 +76,35 @@ def resample_scenes(scenes: int, resamples: int, seed: int) -> np.ndarray:
 def figure_values(cms: np.ndarray, draws: np.ndarray, figure: Figure) -> np.ndarray:
     """The figure, in points (IoU × 100), on each resample: float64 [R]; NaN where it is undefined
     (a class in neither truth nor prediction of the resampled scenes). cms [S, C, C], draws [R, S]."""
-    iou = iou_per_class(cms[draws].sum(1))  # [R, C]: each resample's scenes pooled
+    return figure_of(iou_per_class(cms[draws].sum(1)), figure)  # each resample's scenes pooled
+
+
+def figure_of(iou: np.ndarray, figure: Figure) -> np.ndarray:
+    """The figure in points from per-class IoUs [..., C]: that class's, or the mIoU over SEMANTIC_IDS
+    of the classes that are defined (NaN where none is) → [...]."""
     if figure.class_id is not None:
-        return 100 * iou[:, figure.class_id]
-    sem = iou[:, list(SEMANTIC_IDS)]  # [R, 6]
+        return 100 * iou[..., figure.class_id]
+    sem = iou[..., list(SEMANTIC_IDS)]  # [..., 6]
     seen = ~np.isnan(sem)
-    return np.where(seen.any(1), 100 * np.where(seen, sem, 0).sum(1) / np.maximum(seen.sum(1), 1), np.nan)
+    return np.where(seen.any(-1), 100 * np.where(seen, sem, 0).sum(-1) / np.maximum(seen.sum(-1), 1), np.nan)
 
 
-def run_values(results: list[dict], names: list[str], figure: Figure, draws: np.ndarray,
-               scenes: list[str]) -> np.ndarray:
-    """The figure of each of a group's runs (seeds) on each resample: [n, R]."""
-    values = []
-    for result, name in zip(results, names):
-        own, cms = scene_matrices(result, figure.setting, name)
-        if own != scenes:
-            raise SceneBootstrapError(f"{name} was evaluated on other scenes than {names[0]}: "
-                                      f"{', '.join(own)} against {', '.join(scenes)}")
-        values.append(figure_values(cms, draws, figure))
-    return np.stack(values)
+def side_ious(results: list[dict], names: list[str], settings: set[str], draws: np.ndarray,
+              scenes: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per setting, the per-class IoUs of each of a side's runs (seeds) on each resample [n, R, C]
+    and on each scene alone [n, S, C]: every run's matrices read and pooled once."""
+    out = {}
+    for setting in settings:
+        pooled, alone = [], []
+        for result, name in zip(results, names):
+            own, cms = scene_matrices(result, setting, name)
+            if own != scenes:
+                raise SceneBootstrapError(f"{name} was evaluated on other scenes than {names[0]}: "
+                                          f"{', '.join(own)} against {', '.join(scenes)}")
+            pooled.append(iou_per_class(cms[draws].sum(1)))  # [R, C]
+            alone.append(iou_per_class(cms))  # [S, C]
+        out[setting] = np.stack(pooled), np.stack(alone)
+    return out
 
 
 def resample_runs(values: np.ndarray, seed: int) -> np.ndarray:
@@ -123,23 +133,28 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
     the share of resamples in which other is higher, and each group's figure on each scene alone
     (`per_scene`, in the order of `scenes`). Where a side has several runs, also the difference's
     interval and share when each side's runs are drawn with replacement on every scene draw
-    (`…_with_runs`): the seeds' spread and the scenes' together. Every run must cover the same scenes."""
+    (`…_with_runs`): the seeds' spread and the scenes' together. Every run must cover the same scenes,
+    frames and split."""
     if not base or not other:
         raise SceneBootstrapError("compare needs at least one eval JSON on each side")
     if not 0 < level < 1:
         raise ValueError(f"level must be in (0, 1), got {level}")
-    frames = {name: r.get("frames") for r, name in zip(base + other, base_names + other_names)}
-    if len(set(frames.values())) > 1:  # the same scenes, but not the same frames of them (eval --max-frames)
-        raise SceneBootstrapError("the eval JSONs scored different numbers of frames: "
-                                  + ", ".join(f"{name} {n}" for name, n in frames.items()))
+    names = base_names + other_names
+    for key, what in (("split", "splits"), ("frames", "numbers of frames")):  # the same scenes need not be enough
+        seen = {name: r.get(key) for r, name in zip(base + other, names)}
+        if len(set(seen.values()) - {None}) > 1:
+            raise SceneBootstrapError(f"the eval JSONs scored different {what}: "
+                                      + ", ".join(f"{name} {v}" for name, v in seen.items()))
     scenes, _ = scene_matrices(base[0], figures[0].setting, base_names[0])
     draws = resample_scenes(len(scenes), resamples, seed)
-    alone = np.arange(len(scenes))[:, None]  # [S, 1]: each scene on its own
+    settings = {fig.setting for fig in figures}
+    b_ious = side_ious(base, base_names, settings, draws, scenes)
+    o_ious = side_ious(other, other_names, settings, draws, scenes)
     with_runs = len(base) > 1 or len(other) > 1  # then the runs are resampled too, for a second interval
     rows = []
     for fig in figures:
-        b_runs = run_values(base, base_names, fig, draws, scenes)  # [n_base, R]
-        o_runs = run_values(other, other_names, fig, draws, scenes)
+        (b_pooled, b_alone), (o_pooled, o_alone) = b_ious[fig.setting], o_ious[fig.setting]
+        b_runs, o_runs = figure_of(b_pooled, fig), figure_of(o_pooled, fig)  # [n, R]
         b, o = b_runs.mean(0), o_runs.mean(0)  # [R]
         diff = o - b
         row = {"figure": fig.label, "setting": fig.setting,
@@ -147,8 +162,8 @@ def compare(base: list[dict], other: list[dict], base_names: list[str], other_na
                "base": _round(b[0]), "other": _round(o[0]), "difference": _round(diff[0]),
                "base_interval": _interval(b, level), "other_interval": _interval(o, level),
                "difference_interval": _interval(diff, level), "other_higher": _share_higher(diff),
-               "per_scene": {side: [_round(v) for v in run_values(runs, names, fig, alone, scenes).mean(0)]
-                             for side, runs, names in (("base", base, base_names), ("other", other, other_names))}}
+               "per_scene": {side: [_round(v) for v in figure_of(alone, fig).mean(0)]
+                             for side, alone in (("base", b_alone), ("other", o_alone))}}
         if with_runs:  # the same scene draws, and each side's runs drawn with replacement on each
             diff_runs = resample_runs(o_runs, seed + 2) - resample_runs(b_runs, seed + 1)
             row |= {"difference_interval_with_runs": _interval(diff_runs, level),

@@ -371,7 +371,8 @@ def _add_compare(sub) -> None:
                                    "same split (several: seeds, compared by their mean). The split's scenes are "
                                    "resampled with replacement, the same draws for both sides, and each figure "
                                    "pooled again: the interval says how much the choice of scenes moves the "
-                                   "difference, not how much another seed would.")
+                                   "difference. Where a side has several runs, a second interval also draws the "
+                                   "runs with replacement: the seeds' spread joined to the scenes'.")
     p.add_argument("--base", nargs="+", required=True, metavar="JSON", help="the eval JSONs of the reference model")
     p.add_argument("--other", nargs="+", required=True, metavar="JSON", help="the eval JSONs of the model compared")
     p.add_argument("--resamples", type=positive_int, default=2000, help="bootstrap draws of the scenes (default 2000)")
@@ -399,9 +400,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
             if not isinstance(results[-1], dict):
                 raise CliError(f"{path} is not an eval JSON: it holds a {type(results[-1]).__name__}")
         sides.append(results)
-    if splits := {r.get("split") for side in sides for r in side} - {None}:
-        if len(splits) > 1:
-            raise CliError(f"the eval JSONs are of different splits: {', '.join(sorted(splits))}")
     try:
         r = sb.compare(sides[0], sides[1], list(args.base), list(args.other), resamples=args.resamples,
                        seed=args.seed, level=args.level)
