@@ -76,7 +76,12 @@ def resample_scenes(scenes: int, resamples: int, seed: int) -> np.ndarray:
 def figure_values(cms: np.ndarray, draws: np.ndarray, figure: Figure) -> np.ndarray:
     """The figure, in points (IoU × 100), on each resample: float64 [R]; NaN where it is undefined
     (a class in neither truth nor prediction of the resampled scenes). cms [S, C, C], draws [R, S]."""
-    return figure_of(iou_per_class(cms[draws].sum(1)), figure)  # each resample's scenes pooled
+    return figure_of(pooled_ious(cms, draws), figure)
+
+
+def pooled_ious(cms: np.ndarray, draws: np.ndarray) -> np.ndarray:
+    """Per-class IoUs of each resample's scenes pooled: [R, C]. cms [S, C, C], draws [R, S]."""
+    return iou_per_class(cms[draws].sum(1))
 
 
 def figure_of(iou: np.ndarray, figure: Figure) -> np.ndarray:
@@ -101,7 +106,7 @@ def side_ious(results: list[dict], names: list[str], settings: set[str], draws: 
             if own != scenes:
                 raise SceneBootstrapError(f"{name} was evaluated on other scenes than {names[0]}: "
                                           f"{', '.join(own)} against {', '.join(scenes)}")
-            pooled.append(iou_per_class(cms[draws].sum(1)))  # [R, C]
+            pooled.append(pooled_ious(cms, draws))  # [R, C]
             alone.append(iou_per_class(cms))  # [S, C]
         out[setting] = np.stack(pooled), np.stack(alone)
     return out
